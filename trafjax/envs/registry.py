@@ -1,0 +1,26 @@
+"""``make(name, **options) -> (env, params)`` and the list of registered environments."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from trafjax.envs.base import Env
+from trafjax.envs.ring import RingEnv
+
+REGISTRY: dict[str, Callable[..., Env]] = {
+    "ring-v0": RingEnv,
+}
+"""Environment name -> constructor taking the env's static options as keywords."""
+
+
+def make(name: str, **options):
+    """Build a registered environment; ``options`` set its static fields (e.g.
+    ``make("ring-v0", av_controller="follower_stopper")``). Returns ``(env, default params)``."""
+    if name not in REGISTRY:
+        raise ValueError(f"unknown environment {name!r}; available: {', '.join(sorted(REGISTRY))}")
+    env = REGISTRY[name](**options)
+    return env, env.default_params()
+
+
+def registered() -> list[str]:
+    return sorted(REGISTRY)

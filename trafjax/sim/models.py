@@ -1,0 +1,209 @@
+"""Car-following models and AV controllers as unbatched pure functions.
+
+Every function acts on one vehicle: scalars in, scalar out. Batch over vehicles with ``jax.vmap``
+(or plain broadcasting: the functions only use element-wise ``jnp`` ops, so arrays of any shape
+work too). Units: m, s, m/s, m/s^2. ``gap`` is the bumper-to-bumper distance to the leader;
+``v_lead`` is the leader's speed.
+
+Human models share one signature, ``accel(params, v, v_lead, gap, dt) -> a``, so the simulator can
+select one statically; their parameter structs all name the desired (maximum) speed ``v0`` so that a
+road speed limit can cap it the same way for every model.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+MIN_GAP = 1e-3  # m, gaps are floored here before any division (DESIGN principle 8)
+
+
+@struct.dataclass
+class IDMParams:
+    """Intelligent Driver Model (Treiber et al.; thesis Ch. 2.1). Defaults: Flow's ring."""
+
+    v0: float = 30.0  # desired speed, m/s
+    T: float = 1.0  # desired time headway, s
+    a: float = 1.0  # maximum acceleration, m/s^2
+    b: float = 1.5  # comfortable deceleration, m/s^2
+    delta: float = 4.0  # acceleration exponent
+    s0: float = 2.0  # jam distance, m
+
+
+def idm_accel(p: IDMParams, v, v_lead, gap, dt=None):
+    """IDM acceleration a[1 - (v/v0)^delta - (s*/h)^2], s* = s0 + max(0, vT + v dv/(2 sqrt(ab)))."""
+    del dt
+    h = jnp.maximum(gap, MIN_GAP)
+    s_star = p.s0 + jnp.maximum(0.0, v * p.T + v * (v - v_lead) / (2.0 * jnp.sqrt(p.a * p.b)))
+    return p.a * (1.0 - (v / p.v0) ** p.delta - (s_star / h) ** 2)
+
+
+@struct.dataclass
+class OVMParams:
+    """Optimal Velocity Model (Bando et al.) with a relative-velocity term. Defaults: Flow."""
+
+    v0: float = 30.0  # maximum speed v_max, m/s
+    alpha: float = 1.0  # gain on V(h) - v, 1/s
+    beta: float = 1.0  # gain on v_lead - v, 1/s
+    h_st: float = 2.0  # stopping headway, m
+    h_go: float = 15.0  # go headway, m
+
+
+def ovm_accel(p: OVMParams, v, v_lead, gap, dt=None):
+    """a = alpha (V(h) - v) + beta (v_lead - v) with the cosine optimal-velocity function V."""
+    del dt
+    frac = jnp.clip((gap - p.h_st) / (p.h_go - p.h_st), 0.0, 1.0)
+    v_opt = 0.5 * p.v0 * (1.0 - jnp.cos(jnp.pi * frac))
+    return p.alpha * (v_opt - v) + p.beta * (v_lead - v)
+
+
+@struct.dataclass
+class BandoFTLParams:
+    """Bando optimal velocity plus follow-the-leader term. Defaults: Flow."""
+
+    v0: float = 32.0  # maximum speed v_max, m/s
+    alpha: float = 0.5  # gain on V(h) - v, 1/s
+    beta: float = 20.0  # gain on (v_lead - v)/h^2, m^2/s
+    h_st: float = 2.0  # headway scale, m
+
+
+def bando_ftl_accel(p: BandoFTLParams, v, v_lead, gap, dt=None):
+    """a = alpha (V(h) - v) + beta (v_lead - v)/h^2, V = v_max (tanh(h/h_st - 2) + tanh 2)/(1 + tanh 2)."""
+    del dt
+    h = jnp.maximum(gap, MIN_GAP)
+    v_opt = p.v0 * (jnp.tanh(h / p.h_st - 2.0) + jnp.tanh(2.0)) / (1.0 + jnp.tanh(2.0))
+    return p.alpha * (v_opt - v) + p.beta * (v_lead - v) / h**2
+
+
+@struct.dataclass
+class GippsParams:
+    """Gipps (1981) safe-speed model. Decelerations are negative numbers, as in Flow."""
+
+    v0: float = 30.0  # desired speed, m/s
+    acc: float = 1.5  # maximum acceleration, m/s^2
+    b: float = -1.0  # own maximum deceleration (negative), m/s^2
+    b_l: float = -1.0  # estimate of the leader's maximum deceleration (negative), m/s^2
+    s0: float = 2.0  # jam distance, m
+    tau: float = 1.0  # reaction time, s
+
+
+def gipps_accel(p: GippsParams, v, v_lead, gap, dt):
+    """a = (min(v_acc, v_safe, v0) - v)/dt with Gipps' free and safe speeds."""
+    v_acc = v + 2.5 * p.acc * p.tau * (1.0 - v / p.v0) * jnp.sqrt(0.025 + v / p.v0)
+    disc = p.tau**2 * p.b**2 - p.b * (2.0 * (gap - p.s0) - p.tau * v - v_lead**2 / p.b_l)
+    v_safe = p.tau * p.b + jnp.sqrt(jnp.maximum(disc, 0.0))
+    return (jnp.minimum(jnp.minimum(v_acc, v_safe), p.v0) - v) / dt
+
+
+HUMAN_MODELS = {
+    "idm": (IDMParams, idm_accel),
+    "ovm": (OVMParams, ovm_accel),
+    "bando_ftl": (BandoFTLParams, bando_ftl_accel),
+    "gipps": (GippsParams, gipps_accel),
+}
+"""Name -> (parameter struct, acceleration function) of every human car-following model."""
+
+
+def equilibrium_speed(accel_fn, params, gap, dt=0.1, iters: int = 60):
+    """Uniform-flow speed v* solving accel(v*, v*, gap) = 0, by bisection on [0, v0] (m/s).
+
+    For a ring of length L with N vehicles of length l, ``gap = L/N - l``. ``accel`` must decrease
+    in v at fixed gap (true of every model here).
+    """
+
+    def bisect(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        positive = accel_fn(params, mid, mid, gap, dt) > 0.0
+        return jnp.where(positive, mid, lo), jnp.where(positive, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, iters, bisect, (jnp.zeros_like(gap), jnp.full_like(gap, params.v0)))
+    return 0.5 * (lo + hi)
+
+
+# ----------------------------------------------------------------------------- AV controllers
+
+
+@struct.dataclass
+class FollowerStopperParams:
+    """FollowerStopper (thesis eq. 5.1) and its variants, chosen by value, not by code path.
+
+    Plain: ``c = 0`` and ``h1 = h2 = h3 = 0``. Gap recovery (eq. 5.3): ``c = 0.001``. Time headway:
+    ``h = (0.4, 1.2, 1.8)`` s, which adds ``h_k v`` to each threshold ``dx_k``.
+    The middle-to-free region follows the thesis, ``v~ + (U - v~)(...)``; Flow's code writes
+    ``U - v`` there instead.
+    """
+
+    U: float = 15.0  # desired speed, m/s (Flow default)
+    dx10: float = 4.5  # m
+    dx20: float = 5.25  # m
+    dx30: float = 6.0  # m
+    d1: float = 1.5  # m/s^2
+    d2: float = 1.0  # m/s^2
+    d3: float = 0.5  # m/s^2
+    h1: float = 0.0  # s
+    h2: float = 0.0  # s
+    h3: float = 0.0  # s
+    c: float = 0.0  # gap-recovery gain, 1/(m s)
+
+
+def follower_stopper_gap_recovery(U: float = 15.0) -> FollowerStopperParams:
+    """FollowerStopper with the quadratic gap-recovery term of eq. 5.3 (c = 0.001)."""
+    return FollowerStopperParams(U=U, c=0.001)
+
+
+def follower_stopper_time_headway(U: float = 15.0) -> FollowerStopperParams:
+    """Time-headway FollowerStopper (h1, h2, h3 = 0.4, 1.2, 1.8 s) with gap recovery."""
+    return FollowerStopperParams(U=U, c=0.001, h1=0.4, h2=1.2, h3=1.8)
+
+
+def follower_stopper_speed(p: FollowerStopperParams, v, v_lead, gap):
+    """Commanded speed v_cmd (m/s) of FollowerStopper."""
+    dv_minus = jnp.minimum(v_lead - v, 0.0)
+    dx1 = p.dx10 + dv_minus**2 / (2.0 * p.d1) + p.h1 * v
+    dx2 = p.dx20 + dv_minus**2 / (2.0 * p.d2) + p.h2 * v
+    dx3 = p.dx30 + dv_minus**2 / (2.0 * p.d3) + p.h3 * v
+    v_tilde = jnp.minimum(jnp.maximum(v_lead, 0.0), p.U)
+    region1 = v_tilde * (gap - dx1) / (dx2 - dx1)
+    region2 = v_tilde + (p.U - v_tilde) * (gap - dx2) / (dx3 - dx2)
+    free = p.U + p.c * jnp.maximum(gap - dx3, 0.0) ** 2
+    return jnp.where(
+        gap <= dx1, 0.0, jnp.where(gap <= dx2, region1, jnp.where(gap <= dx3, region2, free))
+    )
+
+
+def speed_to_accel(v_cmd, v, dt, a_min, a_max):
+    """Acceleration (m/s^2) that reaches ``v_cmd`` in one step, clipped to [a_min, a_max]."""
+    return jnp.clip((v_cmd - v) / dt, a_min, a_max)
+
+
+@struct.dataclass
+class PISaturationParams:
+    """Proportional-integral controller with saturation (Stern et al. 2018; Flow's PISaturation)."""
+
+    gamma: float = 2.0  # m
+    g_l: float = 7.0  # lower gap threshold, m
+    g_u: float = 30.0  # upper gap threshold, m
+    v_catch: float = 1.0  # catch-up speed, m/s
+
+
+def pi_saturation_speed(p: PISaturationParams, v_mean, v_cmd_prev, v_lead, gap, v):
+    """New commanded speed (m/s); ``v_mean`` is the mean of the AV's own recent speeds (U)."""
+    dx_s = jnp.maximum(2.0 * (v_lead - v), 4.0)
+    v_target = v_mean + p.v_catch * jnp.clip((gap - p.g_l) / (p.g_u - p.g_l), 0.0, 1.0)
+    alpha = jnp.clip((gap - dx_s) / p.gamma, 0.0, 1.0)
+    beta = 1.0 - 0.5 * alpha
+    return beta * (alpha * v_target + (1.0 - alpha) * v_lead) + (1.0 - beta) * v_cmd_prev
+
+
+def safe_velocity(v, v_lead, gap, dt, delay=0.0):
+    """Flow's "safe_velocity" failsafe speed bound: 2h/dt + (v_l - v) - 2 delay v (m/s)."""
+    return 2.0 * gap / dt + (v_lead - v) - 2.0 * delay * v
+
+
+def apply_failsafe(accel, v, v_lead, gap, dt):
+    """Flow's failsafe: cap the acceleration so that v + a dt does not exceed the safe velocity."""
+    v_safe = safe_velocity(v, v_lead, gap, dt)
+    capped = jnp.where(v_safe > 0.0, (v_safe - v) / dt, -v / dt)
+    return jnp.where(v + accel * dt > v_safe, capped, accel)

@@ -1,0 +1,107 @@
+"""Road structure: the static network shape and the traced road constants, and leader search.
+
+``Network`` fixes shapes and branches (topology, number of slots and lanes) and is static under
+``jit``. ``RoadParams`` holds numbers (lengths, speed limits, inflow, a replayed leader trajectory)
+and is traced, so sweeping a ring length or an inflow rate does not recompile.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax.numpy as jnp
+from flax import struct
+
+from trafjax.sim.state import FREE_GAP, NO_LEADER, TrafficState
+
+Topology = Literal["ring", "open", "platoon"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Network:
+    """Static road shape.
+
+    - ``ring``: a closed single-lane loop of circumference ``RoadParams.length``; all slots active.
+    - ``open``: a single-lane road [0, length] with an inflow at 0 and a free exit at ``length``.
+    - ``platoon``: an unbounded single-lane road whose front vehicle (slot N-1) follows a virtual
+      leader replaying ``RoadParams.leader_*``.
+    """
+
+    topology: Topology
+    num_slots: int
+    num_lanes: int = 1
+
+    def __post_init__(self):
+        if self.topology not in ("ring", "open", "platoon"):
+            raise ValueError(f"unknown topology {self.topology!r}; use ring, open or platoon")
+        if self.num_slots < 1:
+            raise ValueError(f"num_slots must be >= 1, got {self.num_slots}")
+        if self.num_lanes != 1:
+            raise NotImplementedError("multi-lane networks are not implemented yet")
+
+
+@struct.dataclass
+class RoadParams:
+    """Traced road constants. Unused fields (an inflow on a ring) are simply ignored."""
+
+    length: float = 260.0  # m, ring circumference or open-road length
+    limit_starts: jnp.ndarray = struct.field(default_factory=lambda: jnp.zeros(1))  # (K,) m
+    limit_speeds: jnp.ndarray = struct.field(default_factory=lambda: jnp.full(1, 30.0))  # (K,) m/s
+    inflow_rate: float = 0.0  # veh/h entering at x = 0 (open road)
+    inflow_speed: float = 10.0  # m/s, entry speed
+    inflow_av_fraction: float = 0.0  # share of inflow vehicles that are AVs, deterministic
+    insert_min_gap: float = 2.0  # m, an entry needs gap >= insert_min_gap + insert_headway v_in
+    insert_headway: float = 1.0  # s
+    leader_time: jnp.ndarray = struct.field(default_factory=lambda: jnp.zeros(1))  # (M,) s
+    leader_position: jnp.ndarray = struct.field(default_factory=lambda: jnp.zeros(1))  # (M,) m
+    leader_speed: jnp.ndarray = struct.field(default_factory=lambda: jnp.zeros(1))  # (M,) m/s
+    leader_length: float = 5.0  # m
+
+
+def speed_limit_ahead(road: RoadParams, x, decel):
+    """Speed limit at ``x`` (m), lowered ahead of slower segments so a driver braking at ``decel``
+    reaches each downstream limit by its start: min(limit(x), min_j sqrt(v_j^2 + 2 decel (s_j - x))).
+    """
+    starts, speeds = road.limit_starts, road.limit_speeds
+    xs = jnp.asarray(x)[..., None]
+    segment = jnp.clip(jnp.sum(xs >= starts, axis=-1) - 1, 0, starts.shape[-1] - 1)
+    current = speeds[segment]
+    dist = jnp.maximum(starts - xs, 0.0)
+    reachable = jnp.sqrt(speeds**2 + 2.0 * jnp.asarray(decel)[..., None] * dist)
+    ahead = jnp.min(jnp.where(starts > xs, reachable, jnp.inf), axis=-1)
+    return jnp.minimum(current, ahead)
+
+
+def virtual_leader(road: RoadParams, time):
+    """Position (m) and speed (m/s) of the replayed leader at ``time`` (s), linear interpolation."""
+    x = jnp.interp(time, road.leader_time, road.leader_position)
+    v = jnp.interp(time, road.leader_time, road.leader_speed)
+    return x, v
+
+
+def find_leaders(network: Network, road: RoadParams, state: TrafficState):
+    """Leader slot, gap (m) and leader speed (m/s) of every slot: arrays (N,).
+
+    Single-lane slots are kept in road order, so the candidate leader of slot i is slot i + 1
+    (cyclically). On a ring it always is; on an open road it is only if it is active and ahead
+    (the front vehicle's successor is a free slot or the last vehicle, and it sees a free exit);
+    in a platoon the front slot follows the replayed trajectory.
+    """
+    n = network.num_slots
+    nxt = jnp.roll(jnp.arange(n), -1)
+    x_next = jnp.roll(state.position, -1)
+    v_next = jnp.roll(state.speed, -1)
+    len_next = jnp.roll(state.length, -1)
+    if network.topology == "ring":
+        gap = jnp.mod(x_next - state.position, road.length) - len_next
+        gap = jnp.where(n == 1, road.length - state.length, gap)
+        return nxt, gap, v_next
+    if network.topology == "open":
+        ahead = jnp.roll(state.active, -1) & (x_next > state.position) & state.active
+        gap = jnp.where(ahead, x_next - len_next - state.position, FREE_GAP)
+        return jnp.where(ahead, nxt, NO_LEADER), gap, jnp.where(ahead, v_next, state.speed)
+    x_lead, v_lead = virtual_leader(road, state.time)
+    front = jnp.arange(n) == n - 1
+    gap = jnp.where(front, x_lead - road.leader_length, x_next - len_next) - state.position
+    return jnp.where(front, NO_LEADER, nxt), gap, jnp.where(front, v_lead, v_next)

@@ -1,0 +1,235 @@
+"""Scenario builders: a static ``Scenario`` (simulator + layout) and its default ``SimParams``.
+
+    scenario, params = ring(length=260.0)
+    state = scenario.init(params, key)
+    state = scenario.sim.step(params, state, key)
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from trafjax.sim import models
+from trafjax.sim.network import Network, RoadParams, virtual_leader
+from trafjax.sim.state import AV, HUMAN, PIState, TrafficState
+from trafjax.sim.step import SimParams, Simulator, update_leaders
+
+VEHICLE_LENGTH = 5.0  # m
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Static description of a scenario: the simulator and the initial layout.
+
+    ``num_initial`` vehicles are present at t = 0 (all slots on a ring or a platoon), ``num_av`` of
+    them AVs, spread evenly over the slots.
+    """
+
+    sim: Simulator
+    num_initial: int
+    num_av: int = 0
+
+    def __post_init__(self):
+        n = self.sim.network.num_slots
+        if not 0 <= self.num_initial <= n:
+            raise ValueError(f"num_initial must be in [0, {n}], got {self.num_initial}")
+        if not 0 <= self.num_av <= self.num_initial:
+            raise ValueError(f"num_av must be in [0, num_initial={self.num_initial}], got {self.num_av}")
+        if self.sim.network.topology in ("ring", "platoon") and self.num_initial != n:
+            raise ValueError("rings and platoons keep every slot active: num_initial = num_slots")
+
+    @property
+    def num_slots(self) -> int:
+        return self.sim.network.num_slots
+
+    def replace(self, **changes) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+    def av_mask(self) -> np.ndarray:
+        """(N,) bool: which initial slots hold AVs (evenly spread, first one at the lowest slot)."""
+        n, m = self.num_initial, self.num_av
+        mask = np.zeros(self.num_slots, bool)
+        first = self.num_slots - n
+        mask[first + (np.arange(m) * n) // max(m, 1)] = True
+        return mask
+
+    def init(self, params: SimParams, key=None) -> TrafficState:
+        """Initial state: vehicles evenly spaced (ring, open road) or at equilibrium behind the
+        replayed leader (platoon), at rest on rings and at the entry or equilibrium speed elsewhere.
+        ``key`` is unused and reserved for randomised layouts."""
+        del key
+        n, road = self.num_slots, params.road
+        topology = self.sim.network.topology
+        slot = jnp.arange(n, dtype=jnp.float32)
+        present = jnp.arange(n) >= n - self.num_initial
+        if topology == "ring":
+            position = slot * road.length / n
+            speed = jnp.zeros(n)
+        elif topology == "open":
+            spacing = road.length / jnp.maximum(self.num_initial, 1)
+            position = jnp.where(present, (slot - (n - self.num_initial)) * spacing, 0.0)
+            speed = jnp.where(present, road.inflow_speed, 0.0)
+        else:
+            x_lead, v_lead = virtual_leader(road, 0.0)
+            accel_fn = models.HUMAN_MODELS[self.sim.human_model][1]
+            gap = equilibrium_gap(accel_fn, params.human, v_lead, params.dt)
+            position = x_lead - road.leader_length - (n - 1 - slot) * (gap + VEHICLE_LENGTH) - gap
+            speed = jnp.full(n, v_lead)
+        kind = jnp.where(jnp.asarray(self.av_mask()), AV, HUMAN).astype(jnp.int32)
+        state = TrafficState(
+            position=position.astype(jnp.float32),
+            speed=speed.astype(jnp.float32),
+            accel=jnp.zeros(n),
+            lane=jnp.zeros(n, jnp.int32),
+            active=present,
+            kind=kind,
+            length=jnp.full(n, VEHICLE_LENGTH),
+            driver=jax.tree.map(lambda p: jnp.full(n, p, jnp.float32), params.human),
+            leader=jnp.zeros(n, jnp.int32),
+            gap=jnp.zeros(n),
+            leader_speed=jnp.zeros(n),
+            collided=jnp.zeros(n, bool),
+            pi=PIState.create(n, self.sim.pi_history_steps),
+            time=jnp.zeros((), jnp.float32),
+            num_collisions=jnp.zeros((), jnp.int32),
+            num_inserted=jnp.zeros((), jnp.int32),
+            num_exited=jnp.zeros((), jnp.int32),
+            inflow_credit=jnp.zeros((), jnp.float32),
+            insert_slot=jnp.asarray((n - self.num_initial - 1) % n, jnp.int32),
+        )
+        return update_leaders(self.sim.network, road, state)
+
+
+def equilibrium_gap(accel_fn, params, v, dt=0.1, iters: int = 60, max_gap: float = 1e3):
+    """Gap (m) at which a vehicle following a leader at the same speed ``v`` does not accelerate."""
+
+    def bisect(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        positive = accel_fn(params, v, v, mid, dt) > 0.0
+        return jnp.where(positive, lo, mid), jnp.where(positive, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, iters, bisect, (jnp.zeros_like(v), jnp.full_like(v, max_gap)))
+    return 0.5 * (lo + hi)
+
+
+def default_human(human_model: str, **overrides):
+    """The default parameter struct of a human model, with fields overridden."""
+    return models.HUMAN_MODELS[human_model][0](**overrides)
+
+
+def ring(
+    num_vehicles: int = 22,
+    num_av: int = 0,
+    length: float = 260.0,
+    *,
+    dt: float = 0.1,
+    noise: float = 0.2,
+    human_model: str = "idm",
+    human: dict | None = None,
+    **sim_options,
+) -> tuple[Scenario, SimParams]:
+    """Single-lane ring of circumference ``length`` (m), vehicles evenly spaced at rest.
+
+    ``human`` overrides fields of the human-model parameters; ``sim_options`` go to ``Simulator``
+    (``av_controller``, ``noise_form``, ...).
+    """
+    sim = Simulator(Network("ring", num_vehicles), human_model=human_model, **sim_options)
+    params = SimParams(
+        dt=dt,
+        road=RoadParams(length=length),
+        human=default_human(human_model, **(human or {})),
+        noise=noise,
+    )
+    return Scenario(sim, num_initial=num_vehicles, num_av=num_av), params
+
+
+def open_road(
+    num_slots: int = 200,
+    length: float = 2800.0,
+    *,
+    limits: tuple[tuple[float, float], ...] = ((0.0, 30.0), (2500.0, 6.0)),
+    inflow_rate: float = 2215.0,
+    inflow_speed: float = 24.1,
+    av_fraction: float = 0.0,
+    num_initial: int = 0,
+    dt: float = 0.4,
+    noise: float = 0.3,
+    human_model: str = "idm",
+    human: dict | None = None,
+    **sim_options,
+) -> tuple[Scenario, SimParams]:
+    """Single-lane open road [0, length] with an inflow at 0 and a free exit at the end.
+
+    ``limits``: (start position m, speed limit m/s) of each segment, sorted by start, first at 0.
+    The defaults are the Ch. 4.9 highway: 2500 m at 30 m/s, then a 300 m segment at 6 m/s, fed
+    2215 veh/h at 24.1 m/s, IDM a 1.3, b 2.0, noise 0.3, dt 0.4.
+    """
+    starts = np.asarray([s for s, _ in limits], np.float32)
+    if starts[0] != 0.0 or np.any(np.diff(starts) <= 0):
+        raise ValueError(f"speed-limit segments must start at 0 and increase, got {limits}")
+    sim = Simulator(Network("open", num_slots), human_model=human_model, **sim_options)
+    human = {"a": 1.3, "b": 2.0, **(human or {})} if human_model == "idm" else human or {}
+    params = SimParams(
+        dt=dt,
+        road=RoadParams(
+            length=length,
+            limit_starts=jnp.asarray(starts),
+            limit_speeds=jnp.asarray([v for _, v in limits], jnp.float32),
+            inflow_rate=inflow_rate,
+            inflow_speed=inflow_speed,
+            inflow_av_fraction=av_fraction,
+        ),
+        human=default_human(human_model, **human),
+        noise=noise,
+    )
+    return Scenario(sim, num_initial=num_initial, num_av=0), params
+
+
+def load_i24_trajectory(folder: str | Path) -> dict[str, np.ndarray]:
+    """Read ``trajectory.csv`` of an I-24 drive: arrays ``time`` (s), ``position`` (m), ``speed``
+    (m/s), ``accel`` (m/s^2), each (M,)."""
+    path = Path(folder) / "trajectory.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"no trajectory.csv in {folder}")
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    cols = {"time": "time_s", "position": "position_m", "speed": "speed_mps", "accel": "accel_mps2"}
+    return {k: np.asarray([float(r[c]) for r in rows], np.float32) for k, c in cols.items()}
+
+
+def platoon(
+    trajectory: dict[str, np.ndarray],
+    num_vehicles: int = 250,
+    num_av: int = 10,
+    *,
+    dt: float = 0.1,
+    noise: float = 0.0,
+    human_model: str = "idm",
+    human: dict | None = None,
+    **sim_options,
+) -> tuple[Scenario, SimParams]:
+    """A platoon behind a leader replaying ``trajectory`` (keys time, position, speed), starting at
+    the human model's equilibrium gap for the leader's initial speed. Defaults: Ch. 6.5 (250
+    vehicles, one AV per 25, IDM v0 45, T 1)."""
+    sim = Simulator(Network("platoon", num_vehicles), human_model=human_model, **sim_options)
+    human = {"v0": 45.0, "T": 1.0, **(human or {})} if human_model == "idm" else human or {}
+    params = SimParams(
+        dt=dt,
+        road=RoadParams(
+            length=float(trajectory["position"][-1]),
+            limit_speeds=jnp.full(1, 1e3),
+            leader_time=jnp.asarray(trajectory["time"]),
+            leader_position=jnp.asarray(trajectory["position"]),
+            leader_speed=jnp.asarray(trajectory["speed"]),
+        ),
+        human=default_human(human_model, **human),
+        noise=noise,
+    )
+    return Scenario(sim, num_initial=num_vehicles, num_av=num_av), params

@@ -1,0 +1,238 @@
+"""One simulation step: accelerations -> failsafe -> integrate -> boundaries -> leaders.
+
+``Simulator`` is a frozen (static) description of which models run; ``SimParams`` holds every
+number and is traced. ``Simulator.step`` is a pure function of (params, state, key, av_accel) and is
+differentiable with respect to the AV accelerations and the driver parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from trafjax.sim import models
+from trafjax.sim.network import Network, RoadParams, find_leaders, speed_limit_ahead
+from trafjax.sim.state import AV, HUMAN, TrafficState
+
+AVController = Literal["human", "external", "follower_stopper", "pi_saturation"]
+NoiseForm = Literal["sqrt_dt", "unscaled"]
+
+
+@struct.dataclass
+class SimParams:
+    """Traced simulation constants. ``human`` is the model struct new (inflow) vehicles get."""
+
+    dt: float = 0.1  # s
+    road: RoadParams = struct.field(default_factory=RoadParams)
+    human: Any = struct.field(default_factory=models.IDMParams)
+    noise: float = 0.2  # std of the human acceleration noise, m/s^2 (see ``NoiseForm``)
+    limit_decel: float = 1.5  # m/s^2, braking drivers plan for ahead of a lower speed limit
+    av_accel_min: float = -1.0  # m/s^2
+    av_accel_max: float = 1.0  # m/s^2
+    follower_stopper: models.FollowerStopperParams = struct.field(
+        default_factory=models.FollowerStopperParams
+    )
+    pi: models.PISaturationParams = struct.field(default_factory=models.PISaturationParams)
+
+
+@dataclasses.dataclass(frozen=True)
+class Simulator:
+    """Static choice of models.
+
+    - ``human_model``: a key of ``models.HUMAN_MODELS``; every human (and every AV whose
+      controller is ``human``) drives with it, using its own per-vehicle parameters.
+    - ``av_controller``: ``human`` (drives like the humans, noise included), ``external`` (the
+      acceleration comes from the caller, e.g. an RL action), ``follower_stopper`` or
+      ``pi_saturation``. Controller accelerations are clipped to [av_accel_min, av_accel_max].
+    - ``noise_form``: ``sqrt_dt`` adds sqrt(dt) N(0, noise) (Flow since mid-2020); ``unscaled``
+      adds N(0, noise) (the earlier papers).
+    - ``av_failsafe``: apply Flow's safe-velocity failsafe to AVs not driving as humans.
+    - ``pi_history_steps``: length of the PI controller's speed memory (38 s / dt in Flow).
+    """
+
+    network: Network
+    human_model: str = "idm"
+    av_controller: AVController = "external"
+    noise_form: NoiseForm = "sqrt_dt"
+    av_failsafe: bool = True
+    pi_history_steps: int = 380
+
+    def __post_init__(self):
+        if self.human_model not in models.HUMAN_MODELS:
+            raise ValueError(
+                f"unknown human model {self.human_model!r}; choose from {sorted(models.HUMAN_MODELS)}"
+            )
+        if self.av_controller not in ("human", "external", "follower_stopper", "pi_saturation"):
+            raise ValueError(f"unknown AV controller {self.av_controller!r}")
+        if self.noise_form not in ("sqrt_dt", "unscaled"):
+            raise ValueError(f"unknown noise form {self.noise_form!r}; use sqrt_dt or unscaled")
+
+    def replace(self, **changes) -> Simulator:
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def accel_fn(self):
+        return models.HUMAN_MODELS[self.human_model][1]
+
+    def human_accel(self, params: SimParams, state: TrafficState, key):
+        """Human-model acceleration of every slot (m/s^2), speed limit and noise included."""
+        v0 = speed_limit_ahead(params.road, state.position, params.limit_decel)
+        driver = state.driver.replace(v0=jnp.minimum(state.driver.v0, v0))
+        accel = self.accel_fn(driver, state.speed, state.leader_speed, state.gap, params.dt)
+        scale = jnp.sqrt(params.dt) if self.noise_form == "sqrt_dt" else 1.0
+        return accel + scale * params.noise * jax.random.normal(key, accel.shape)
+
+    def av_accel(self, params: SimParams, state: TrafficState, external):
+        """AV controller acceleration (m/s^2) of every slot and the updated PI memory."""
+        v, v_lead, gap, dt = state.speed, state.leader_speed, state.gap, params.dt
+        lo, hi = params.av_accel_min, params.av_accel_max
+        pi = state.pi
+        if self.av_controller == "external":
+            if external is None:
+                raise ValueError("av_controller='external' needs av_accel in step()")
+            accel = jnp.clip(jnp.broadcast_to(external, v.shape), lo, hi)
+        elif self.av_controller == "follower_stopper":
+            v_cmd = models.follower_stopper_speed(params.follower_stopper, v, v_lead, gap)
+            accel = models.speed_to_accel(v_cmd, v, dt, lo, hi)
+        else:
+            h = pi.history.shape[-1]
+            history = pi.history.at[:, pi.count % h].set(v)
+            v_mean = jnp.sum(history, axis=-1) / jnp.minimum(pi.count + 1, h)
+            v_cmd = models.pi_saturation_speed(params.pi, v_mean, pi.v_cmd, v_lead, gap, v)
+            accel = models.speed_to_accel(v_cmd, v, dt, lo, hi)
+            pi = pi.replace(history=history, count=pi.count + 1, v_cmd=v_cmd)
+        if self.av_failsafe:
+            accel = models.apply_failsafe(accel, v, v_lead, gap, dt)
+        return accel, pi
+
+    def step(self, params: SimParams, state: TrafficState, key, av_accel=None) -> TrafficState:
+        """Advance by ``params.dt``. ``av_accel``: (N,) or scalar, read for AV slots only when
+        ``av_controller == 'external'``."""
+        accel = self.human_accel(params, state, key)
+        pi = state.pi
+        if self.av_controller != "human":
+            av, pi = self.av_accel(params, state, av_accel)
+            accel = jnp.where(state.kind == AV, av, accel)
+        accel = jnp.where(state.active, accel, 0.0)
+        state = integrate(state.replace(pi=pi), accel, params.dt)
+        state = apply_boundaries(self.network, params, state)
+        return update_leaders(self.network, params.road, state)
+
+
+def integrate(state: TrafficState, accel, dt) -> TrafficState:
+    """Ballistic update x' = x + v dt + a dt^2/2, v' = v + a dt, with a >= -v/dt so v' >= 0."""
+    a = jnp.maximum(accel, -state.speed / dt)
+    return state.replace(
+        position=state.position + state.speed * dt + 0.5 * a * dt**2,
+        speed=jnp.maximum(state.speed + a * dt, 0.0),
+        accel=a,
+        time=state.time + dt,
+    )
+
+
+def apply_boundaries(network: Network, params: SimParams, state: TrafficState) -> TrafficState:
+    """Wrap positions on a ring; outflow and inflow on an open road; nothing for a platoon."""
+    road = params.road
+    if network.topology == "ring":
+        return state.replace(position=jnp.mod(state.position, road.length))
+    if network.topology == "open":
+        return apply_inflow(params, apply_outflow(road, state))
+    return state
+
+
+def apply_outflow(road: RoadParams, state: TrafficState) -> TrafficState:
+    """Free the slots of vehicles whose front passed the end of the road."""
+    exited = state.active & (state.position > road.length)
+    return state.replace(
+        active=state.active & ~exited,
+        speed=jnp.where(exited, 0.0, state.speed),
+        num_exited=state.num_exited + jnp.sum(exited, dtype=jnp.int32),
+    )
+
+
+def apply_inflow(params: SimParams, state: TrafficState) -> TrafficState:
+    """Insert at most one vehicle at x = 0 when the inflow owes one, the next slot is free and the
+    gap to the last vehicle is at least ``insert_min_gap + insert_headway * inflow_speed``.
+
+    Inflow vehicles are evenly spaced in time (rate veh/h); the k-th is an AV when
+    floor(k p) > floor((k - 1) p) for AV fraction p. They take the driver parameters
+    ``params.human``.
+    """
+    road, n = params.road, state.num_slots
+    credit = state.inflow_credit + road.inflow_rate / 3600.0 * params.dt
+    slot = state.insert_slot
+    tail = (slot + 1) % n
+    tail_gap = jnp.where(state.active[tail], state.position[tail] - state.length[tail], jnp.inf)
+    room = tail_gap >= road.insert_min_gap + road.insert_headway * road.inflow_speed
+    insert = (credit >= 1.0) & ~state.active[slot] & room
+    is_new = insert & (jnp.arange(n) == slot)
+    k = state.num_inserted + 1
+    p = road.inflow_av_fraction
+    kind = jnp.where(jnp.floor(k * p) > jnp.floor((k - 1) * p), AV, HUMAN)
+
+    def put(old, new):
+        return jnp.where(is_new, jnp.asarray(new, old.dtype), old)
+
+    return state.replace(
+        position=put(state.position, 0.0),
+        speed=put(state.speed, road.inflow_speed),
+        accel=put(state.accel, 0.0),
+        active=state.active | is_new,
+        kind=put(state.kind, kind),
+        driver=jax.tree.map(put, state.driver, params.human),
+        num_inserted=state.num_inserted + insert.astype(jnp.int32),
+        inflow_credit=credit - insert.astype(credit.dtype),
+        insert_slot=jnp.where(insert, (slot - 1) % n, slot),
+    )
+
+
+def update_leaders(network: Network, road: RoadParams, state: TrafficState) -> TrafficState:
+    """Recompute leaders and gaps, and flag collisions (an active vehicle with a negative gap)."""
+    leader, gap, leader_speed = find_leaders(network, road, state)
+    collided = state.active & (gap < 0.0)
+    return state.replace(
+        leader=leader,
+        gap=gap,
+        leader_speed=leader_speed,
+        collided=collided,
+        num_collisions=state.num_collisions + jnp.sum(collided, dtype=jnp.int32),
+    )
+
+
+@struct.dataclass
+class Frame:
+    """What a trajectory records per step: every field (N,) (``time`` is ())."""
+
+    time: jnp.ndarray
+    position: jnp.ndarray
+    speed: jnp.ndarray
+    accel: jnp.ndarray
+    lane: jnp.ndarray
+    active: jnp.ndarray
+    kind: jnp.ndarray
+    collided: jnp.ndarray
+
+    @classmethod
+    def of(cls, s: TrafficState) -> Frame:
+        return cls(s.time, s.position, s.speed, s.accel, s.lane, s.active, s.kind, s.collided)
+
+
+def rollout(sim: Simulator, params: SimParams, state: TrafficState, key, num_steps: int,
+            av_accel=None):
+    """Run ``num_steps`` steps under ``lax.scan``; returns (final state, ``Frame`` per step with a
+    leading time axis).
+
+    ``av_accel``: None, or (num_steps, N) / (num_steps,) external AV accelerations.
+    """
+    keys = jax.random.split(key, num_steps)
+
+    def body(s, inputs):
+        k, a = inputs
+        s = sim.step(params, s, k, a)
+        return s, Frame.of(s)
+
+    return jax.lax.scan(body, state, (keys, av_accel))
