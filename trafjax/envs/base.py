@@ -44,9 +44,9 @@ class Box:
         return (x.shape == self.shape) & jnp.all((x >= self.low) & (x <= self.high))
 
     def to_gymnasium(self) -> gymnasium.spaces.Box:
-        return gymnasium.spaces.Box(low=np.broadcast_to(np.asarray(self.low, self.dtype), self.shape),
-                                    high=np.broadcast_to(np.asarray(self.high, self.dtype), self.shape),
-                                    shape=self.shape, dtype=self.dtype)
+        low = np.broadcast_to(np.asarray(self.low, self.dtype), self.shape)
+        high = np.broadcast_to(np.asarray(self.high, self.dtype), self.shape)
+        return gymnasium.spaces.Box(low=low, high=high, shape=self.shape, dtype=self.dtype)
 
 
 class Env:

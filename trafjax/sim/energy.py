@@ -17,7 +17,7 @@ METERS_PER_MILE = 1609.34
 
 @struct.dataclass
 class FuelModel:
-    """Coefficients of one polynomial fuel model; ``gal_per_h_per_g_per_s`` converts g/s to gal/h."""
+    """Coefficients of one polynomial fit; ``gal_per_h_per_g_per_s`` converts g/s to gal/h."""
 
     C0: float
     C1: float

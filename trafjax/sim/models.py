@@ -69,7 +69,8 @@ class BandoFTLParams:
 
 
 def bando_ftl_accel(p: BandoFTLParams, v, v_lead, gap, dt=None):
-    """a = alpha (V(h) - v) + beta (v_lead - v)/h^2, V = v_max (tanh(h/h_st - 2) + tanh 2)/(1 + tanh 2)."""
+    """a = alpha (V(h) - v) + beta (v_lead - v)/h^2,
+    V(h) = v_max (tanh(h/h_st - 2) + tanh 2)/(1 + tanh 2)."""
     del dt
     h = jnp.maximum(gap, MIN_GAP)
     v_opt = p.v0 * (jnp.tanh(h / p.h_st - 2.0) + jnp.tanh(2.0)) / (1.0 + jnp.tanh(2.0))
@@ -118,7 +119,8 @@ def equilibrium_speed(accel_fn, params, gap, dt=0.1, iters: int = 60):
         positive = accel_fn(params, mid, mid, gap, dt) > 0.0
         return jnp.where(positive, mid, lo), jnp.where(positive, hi, mid)
 
-    lo, hi = jax.lax.fori_loop(0, iters, bisect, (jnp.zeros_like(gap), jnp.full_like(gap, params.v0)))
+    bounds = (jnp.zeros_like(gap), jnp.full_like(gap, params.v0))
+    lo, hi = jax.lax.fori_loop(0, iters, bisect, bounds)
     return 0.5 * (lo + hi)
 
 

@@ -60,8 +60,9 @@ class RoadParams:
 
 
 def speed_limit_ahead(road: RoadParams, x, decel):
-    """Speed limit at ``x`` (m), lowered ahead of slower segments so a driver braking at ``decel``
-    reaches each downstream limit by its start: min(limit(x), min_j sqrt(v_j^2 + 2 decel (s_j - x))).
+    """Speed limit at ``x`` (m), lowered ahead of slower segments so that a driver braking at
+    ``decel`` reaches each downstream limit v_j by its start s_j:
+    min(limit(x), min_j sqrt(v_j^2 + 2 decel (s_j - x))).
     """
     starts, speeds = road.limit_starts, road.limit_speeds
     xs = jnp.asarray(x)[..., None]

@@ -40,7 +40,9 @@ class Scenario:
         if not 0 <= self.num_initial <= n:
             raise ValueError(f"num_initial must be in [0, {n}], got {self.num_initial}")
         if not 0 <= self.num_av <= self.num_initial:
-            raise ValueError(f"num_av must be in [0, num_initial={self.num_initial}], got {self.num_av}")
+            raise ValueError(
+                f"num_av must be in [0, num_initial={self.num_initial}], got {self.num_av}"
+            )
         if self.sim.network.topology in ("ring", "platoon") and self.num_initial != n:
             raise ValueError("rings and platoons keep every slot active: num_initial = num_slots")
 

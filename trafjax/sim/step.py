@@ -64,7 +64,8 @@ class Simulator:
     def __post_init__(self):
         if self.human_model not in models.HUMAN_MODELS:
             raise ValueError(
-                f"unknown human model {self.human_model!r}; choose from {sorted(models.HUMAN_MODELS)}"
+                f"unknown human model {self.human_model!r}; "
+                f"choose from {sorted(models.HUMAN_MODELS)}"
             )
         if self.av_controller not in ("human", "external", "follower_stopper", "pi_saturation"):
             raise ValueError(f"unknown AV controller {self.av_controller!r}")
