@@ -41,7 +41,9 @@ class Box:
 
     def contains(self, x) -> jnp.ndarray:
         x = jnp.asarray(x)
-        return (x.shape == self.shape) & jnp.all((x >= self.low) & (x <= self.high))
+        if x.shape != self.shape:
+            return jnp.asarray(False)
+        return jnp.all((x >= self.low) & (x <= self.high))
 
     def to_gymnasium(self) -> gymnasium.spaces.Box:
         low = np.broadcast_to(np.asarray(self.low, self.dtype), self.shape)
@@ -66,9 +68,11 @@ class Env:
         raise NotImplementedError
 
     def observation_space(self, params) -> Box:
+        """Space of one observation; built from concrete params, outside ``jit``."""
         raise NotImplementedError
 
     def action_space(self, params) -> Box:
+        """Space of one action; built from concrete params, outside ``jit``."""
         raise NotImplementedError
 
     @property

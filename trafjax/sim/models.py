@@ -199,13 +199,22 @@ def pi_saturation_speed(p: PISaturationParams, v_mean, v_cmd_prev, v_lead, gap, 
     return beta * (alpha * v_target + (1.0 - alpha) * v_lead) + (1.0 - beta) * v_cmd_prev
 
 
-def safe_velocity(v, v_lead, gap, dt, delay=0.0):
-    """Flow's "safe_velocity" failsafe speed bound: 2h/dt + (v_l - v) - 2 delay v (m/s)."""
-    return 2.0 * gap / dt + (v_lead - v) - 2.0 * delay * v
+def safe_velocity(v, v_lead, gap, dt):
+    """Highest next-step speed (m/s) that cannot lead to a collision: h/dt + (v_l - v)/2.
+
+    This is Flow's "safe_velocity" failsafe, 2h/dt + (v_l - v), adapted to ballistic integration.
+    Flow's bound keeps the gap non-negative over one step under SUMO's Euler update (x' = x + v' dt,
+    where stopping means not moving). Under the ballistic update a vehicle still moves v dt/2
+    while braking to a stop, so the bound must also leave room to stop in the next step: with the
+    leader braking to a stop (it moves at least v_l dt/2), the new gap
+    h + v_l dt/2 - (v + v') dt/2 must be at least v' dt/2, which gives the bound above.
+    """
+    return gap / dt + 0.5 * (v_lead - v)
 
 
 def apply_failsafe(accel, v, v_lead, gap, dt):
-    """Flow's failsafe: cap the acceleration so that v + a dt does not exceed the safe velocity."""
+    """Cap the acceleration so that v + a dt does not exceed ``safe_velocity`` (braking harder
+    than the controller's bounds if needed, as Flow does); stop if even that is impossible."""
     v_safe = safe_velocity(v, v_lead, gap, dt)
     capped = jnp.where(v_safe > 0.0, (v_safe - v) / dt, -v / dt)
     return jnp.where(v + accel * dt > v_safe, capped, accel)

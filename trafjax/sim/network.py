@@ -65,9 +65,14 @@ def speed_limit_ahead(road: RoadParams, x, decel):
     min(limit(x), min_j sqrt(v_j^2 + 2 decel (s_j - x))).
     """
     starts, speeds = road.limit_starts, road.limit_speeds
-    xs = jnp.asarray(x)[..., None]
-    segment = jnp.clip(jnp.sum(xs >= starts, axis=-1) - 1, 0, starts.shape[-1] - 1)
-    current = speeds[segment]
+    x = jnp.asarray(x)
+    if starts.shape[-1] == 1:  # one segment (a static shape): a constant limit
+        return jnp.broadcast_to(speeds[..., 0:1], x.shape)
+    xs = x[..., None]
+    ends = jnp.concatenate([starts[..., 1:], jnp.full(starts.shape[:-1] + (1,), jnp.inf)], -1)
+    in_segment = (xs >= starts) & (xs < ends)
+    current = jnp.sum(jnp.where(in_segment, speeds, 0.0), axis=-1)
+    current = jnp.where(xs[..., 0] < starts[..., 0], speeds[..., 0], current)
     dist = jnp.maximum(starts - xs, 0.0)
     reachable = jnp.sqrt(speeds**2 + 2.0 * jnp.asarray(decel)[..., None] * dist)
     ahead = jnp.min(jnp.where(starts > xs, reachable, jnp.inf), axis=-1)

@@ -1,0 +1,168 @@
+"""Evaluate an AV controller on ``ring-v0`` across ring lengths (thesis Fig. 3.6).
+
+    python -m trafjax.evaluate --env ring-v0 --controller follower_stopper --lengths 220:270:10
+
+For every length L and seed it runs one episode (the warm-up with the AV driving as a human, then
+the horizon with the controller) and reports, averaged over seeds: the mean speed of all vehicles
+over the last 100 s, the uniform-flow speed v*(L) solved from the IDM parameters, MPG (RAV4 v2,
+all vehicles, same window), mean |acceleration| (same window) and collisions (whole episode).
+FollowerStopper's desired speed U is v*(L_cal) of ``--calibration-length`` (260 m by default),
+as the thesis calibrated the hand-crafted controllers to one density.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from trafjax.envs import make, registered
+from trafjax.envs.ring import RingEnv, RingParams
+from trafjax.sim import energy, metrics, models, scenarios
+from trafjax.sim.step import Frame
+
+CONTROLLERS = ("human", "follower_stopper", "pi_saturation")
+FS_VARIANTS = {
+    "plain": models.FollowerStopperParams,
+    "gap_recovery": models.follower_stopper_gap_recovery,
+    "time_headway": models.follower_stopper_time_headway,
+}
+WINDOW_S = 100.0
+
+
+def parse_lengths(spec: str) -> list[int]:
+    """'220:270:10' -> [220, 230, ..., 270] (inclusive stop); '260' or '230,260' also work."""
+    try:
+        if ":" in spec:
+            start, stop, step = (int(x) for x in spec.split(":"))
+            if step <= 0 or stop < start:
+                raise ValueError
+            return list(range(start, stop + 1, step))
+        return [int(x) for x in spec.split(",")]
+    except ValueError:
+        raise ValueError(f"bad --lengths {spec!r}: use START:STOP:STEP (e.g. 220:270:10) "
+                         "or a comma list") from None
+
+
+def uniform_flow_speed(env: RingEnv, params: RingParams, length):
+    """v*(L) in m/s: the speed at which evenly spaced humans neither accelerate nor brake."""
+    gap = jnp.asarray(length, jnp.float32) / env.num_vehicles - scenarios.VEHICLE_LENGTH
+    return models.equilibrium_speed(env.scenario.sim.accel_fn, params.sim.human, gap)
+
+
+def run_episode(env: RingEnv, params: RingParams, key, policy=None):
+    """One episode at ``params`` (fix the length with length_min = length_max); returns the
+    ``Frame`` of every control step (leading axis = horizon). ``policy(obs) -> action``; the
+    default sends zero actions (ignored by built-in controllers)."""
+    key_reset, key_run = jax.random.split(key)
+    obs, state = env.reset(key_reset, params)
+    zero = jnp.zeros(env.action_space(params).shape)
+
+    def body(carry, k):
+        obs, state = carry
+        action = zero if policy is None else policy(obs)
+        obs, state, *_ = env.step(k, state, action, params)
+        return (obs, state), Frame.of(state.traffic)
+
+    _, frames = jax.lax.scan(body, (obs, state), jax.random.split(key_run, env.horizon))
+    return frames
+
+
+def episode_metrics(env: RingEnv, params: RingParams, frames: Frame) -> dict:
+    """Metrics of one episode over its last ``WINDOW_S`` seconds (collisions over all of it)."""
+    dt = params.sim.dt
+    window = jnp.minimum(jnp.round(WINDOW_S / dt).astype(jnp.int32), env.horizon)
+    last = jnp.arange(env.horizon) >= env.horizon - window
+    act = frames.active & last[:, None]
+    return {
+        "mean_speed": metrics.mean_speed(frames.speed, act),
+        "mpg": energy.mpg(energy.RAV4_V2, frames.speed, frames.accel, dt, act),
+        "mean_abs_accel": metrics.mean_abs_accel(frames.accel, act),
+        "collisions": jnp.sum(frames.collided),
+    }
+
+
+def evaluate_lengths(env: RingEnv, params: RingParams, lengths, seeds: int, key, policy=None):
+    """Per-length metrics averaged over ``seeds`` episodes: all lengths and seeds run as one
+    vmapped, compiled program. Returns a list of dicts (one per length)."""
+    lengths = jnp.asarray(lengths, jnp.int32)
+
+    def one(length, k):
+        p = params.replace(length_min=length, length_max=length)
+        return episode_metrics(env, p, run_episode(env, p, k, policy))
+
+    keys = jax.random.split(key, (lengths.shape[0], seeds))
+    per_seed = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0))))(lengths, keys)
+    v_star = jax.vmap(lambda L: uniform_flow_speed(env, params, L))(lengths)
+    rows = []
+    for i, length in enumerate(np.asarray(lengths)):
+        rows.append({
+            "length": int(length),
+            "mean_speed": float(jnp.mean(per_seed["mean_speed"][i])),
+            "uniform_flow_speed": float(v_star[i]),
+            "mpg": float(jnp.mean(per_seed["mpg"][i])),
+            "mean_abs_accel": float(jnp.mean(per_seed["mean_abs_accel"][i])),
+            "collisions": int(jnp.sum(per_seed["collisions"][i])),
+        })
+    return rows
+
+
+def controller_env(env_name: str, controller: str, fs_variant: str, calibration_length: float,
+                   **env_options):
+    """The env with ``controller`` driving the AV, and params with U calibrated."""
+    env, params = make(env_name, av_controller=controller, **env_options)
+    fs = FS_VARIANTS[fs_variant]()
+    u = uniform_flow_speed(env, params, calibration_length)
+    return env, params.replace(sim=params.sim.replace(follower_stopper=fs.replace(U=u)))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m trafjax.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="ring-v0", help=f"one of: {', '.join(registered())}")
+    p.add_argument("--controller", choices=CONTROLLERS, default="human")
+    p.add_argument("--lengths", default="220:270:10", help="START:STOP:STEP (inclusive), m")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seed", type=int, default=0, help="base random seed")
+    p.add_argument("--calibration-length", type=float, default=260.0,
+                   help="ring length (m) whose uniform-flow speed is FollowerStopper's U")
+    p.add_argument("--fs-variant", choices=sorted(FS_VARIANTS), default="plain")
+    p.add_argument("--json", action="store_true", help="print a JSON list, one object per length")
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.env != "ring-v0":
+        parser.error(f"--env {args.env!r}: only ring-v0 is evaluated by length")
+    if args.seeds < 1:
+        parser.error("--seeds must be >= 1")
+    try:
+        lengths = parse_lengths(args.lengths)
+    except ValueError as err:
+        parser.error(str(err))
+    env, params = controller_env(args.env, args.controller, args.fs_variant,
+                                 args.calibration_length)
+    rows = evaluate_lengths(env, params, lengths, args.seeds, jax.random.PRNGKey(args.seed))
+    for row in rows:
+        row["controller"] = args.controller
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    print(f"controller {args.controller}, {args.seeds} seeds, metrics over the last "
+          f"{WINDOW_S:.0f} s")
+    print(f"{'L (m)':>6} {'mean v':>8} {'v*(L)':>8} {'v/v*':>6} {'mpg':>7} {'|a|':>7} {'coll':>5}")
+    for r in rows:
+        print(f"{r['length']:>6} {r['mean_speed']:>8.3f} {r['uniform_flow_speed']:>8.3f} "
+              f"{r['mean_speed'] / r['uniform_flow_speed']:>6.3f} {r['mpg']:>7.2f} "
+              f"{r['mean_abs_accel']:>7.3f} {r['collisions']:>5}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

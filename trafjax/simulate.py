@@ -1,0 +1,148 @@
+"""Run a traffic scenario and write its trajectory, a time-space diagram and metrics.
+
+    python -m trafjax.simulate --scenario ring --length 260 --vehicles 22 --steps 3000 --seed 0 \
+        --out runs/ring260
+
+Writes ``trajectory.npz`` (``time`` (T,), ``position``, ``speed``, ``accel``, ``lane``, ``active``,
+``kind`` (T, N)), ``timespace.png``, ``speed.png`` and ``metrics.json`` into ``--out``, and prints
+the metrics (``--json`` for machine-readable output).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from trafjax.sim import energy, metrics, models, plot, scenarios
+from trafjax.sim.state import AV
+from trafjax.sim.step import rollout
+
+CONTROLLERS = ("human", "follower_stopper", "pi_saturation")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m trafjax.simulate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", choices=("ring", "open_road", "platoon"), default="ring")
+    p.add_argument("--length", type=float, default=None,
+                   help="ring circumference or road length, m (ring 260, open road 2800)")
+    p.add_argument("--vehicles", type=int, default=None,
+                   help="vehicles on the ring / platoon, slots on the open road (22 / 250 / 200)")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dt", type=float, default=None, help="s (ring and platoon 0.1, open road 0.4)")
+    p.add_argument("--noise", type=float, default=None, help="human acceleration noise std, m/s^2")
+    p.add_argument("--noise-form", choices=("sqrt_dt", "unscaled"), default="sqrt_dt")
+    p.add_argument("--human-model", choices=sorted(models.HUMAN_MODELS), default="idm")
+    p.add_argument("--num-av", type=int, default=0, help="AVs among the vehicles (ring, platoon)")
+    p.add_argument("--av-controller", choices=CONTROLLERS, default="follower_stopper")
+    p.add_argument("--av-speed", type=float, default=None,
+                   help="FollowerStopper desired speed U, m/s (default: the ring's uniform-flow "
+                        "speed, 15 elsewhere)")
+    p.add_argument("--inflow", type=float, default=2215.0, help="open road inflow, veh/h")
+    p.add_argument("--av-fraction", type=float, default=0.0, help="open road AV share of inflow")
+    p.add_argument("--trajectory", type=Path, default=None,
+                   help="platoon: folder with the leader's trajectory.csv (an I-24 drive)")
+    p.add_argument("--throughput-at", type=float, default=None,
+                   help="position (m) where throughput is counted (default: mid-road)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    return p
+
+
+def build_scenario(args):
+    """(scenario, params) from the parsed arguments."""
+    sim_opts = {"noise_form": args.noise_form, "human_model": args.human_model,
+                "av_controller": args.av_controller if args.num_av else "human"}
+    extra = {k: v for k, v in (("dt", args.dt), ("noise", args.noise)) if v is not None}
+    if args.scenario == "ring":
+        scenario, params = scenarios.ring(args.vehicles or 22, args.num_av,
+                                          args.length or 260.0, **extra, **sim_opts)
+    elif args.scenario == "open_road":
+        sim_opts["av_controller"] = args.av_controller if args.av_fraction else "human"
+        scenario, params = scenarios.open_road(args.vehicles or 200, args.length or 2800.0,
+                                               inflow_rate=args.inflow,
+                                               av_fraction=args.av_fraction, **extra, **sim_opts)
+    else:
+        if args.trajectory is None:
+            raise ValueError("--scenario platoon needs --trajectory FOLDER (e.g. an I-24 drive)")
+        trajectory = scenarios.load_i24_trajectory(args.trajectory)
+        scenario, params = scenarios.platoon(trajectory, args.vehicles or 250, args.num_av,
+                                             **extra, **sim_opts)
+    return scenario, with_av_speed(scenario, params, args.av_speed)
+
+
+def with_av_speed(scenario, params, av_speed):
+    """Set FollowerStopper's U: given, or the ring's uniform-flow speed, or Flow's 15 m/s."""
+    if av_speed is None and scenario.sim.network.topology == "ring":
+        gap = params.road.length / scenario.num_slots - scenarios.VEHICLE_LENGTH
+        av_speed = models.equilibrium_speed(scenario.sim.accel_fn, params.human, jnp.float32(gap))
+    if av_speed is None:
+        return params
+    return params.replace(follower_stopper=params.follower_stopper.replace(U=av_speed))
+
+
+def summarize(frames, params, scenario, x_count) -> dict:
+    """Metrics of a recorded run (numbers as Python floats)."""
+    dt = params.dt
+    ring_length = params.road.length if scenario.sim.network.topology == "ring" else None
+    act = frames.active
+    out = {
+        "mean_speed": metrics.mean_speed(frames.speed, act),
+        "mean_abs_accel": metrics.mean_abs_accel(frames.accel, act),
+        "speed_std": metrics.speed_std(frames.speed, act),
+        "mpg": energy.mpg(energy.RAV4_V2, frames.speed, frames.accel, dt, act),
+        "throughput_veh_per_h": metrics.throughput(frames.position, act, x_count, dt, ring_length),
+        "collisions": jnp.sum(frames.collided),
+        "min_speed": jnp.min(jnp.where(act, frames.speed, jnp.inf)),
+    }
+    return {k: float(v) for k, v in out.items()}
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.steps < 1:
+        parser.error("--steps must be >= 1")
+    try:
+        scenario, params = build_scenario(args)
+    except (ValueError, FileNotFoundError) as err:
+        parser.error(str(err))
+    key = jax.random.PRNGKey(args.seed)
+    start = time.perf_counter()
+    state = scenario.init(params, key)
+    run = jax.jit(lambda p, s, k: rollout(scenario.sim, p, s, k, args.steps))
+    _, frames = jax.block_until_ready(run(params, state, key))
+    wall = time.perf_counter() - start
+    x_count = args.throughput_at if args.throughput_at is not None else 0.5 * params.road.length
+    result = {"scenario": args.scenario, "steps": args.steps, "seed": args.seed,
+              **summarize(frames, params, scenario, x_count), "wall_s": wall}
+    args.out.mkdir(parents=True, exist_ok=True)
+    arrays = {k: np.asarray(getattr(frames, k)) for k in
+              ("time", "position", "speed", "accel", "lane", "active", "kind")}
+    np.savez_compressed(args.out / "trajectory.npz", **arrays)
+    ring_length = float(params.road.length) if args.scenario == "ring" else None
+    title = f"{args.scenario}: mean speed {result['mean_speed']:.2f} m/s"
+    plot.time_space_diagram(arrays["time"], arrays["position"], arrays["speed"], arrays["active"],
+                            ring_length=ring_length, title=title, path=args.out / "timespace.png")
+    plot.speed_plot(arrays["time"], arrays["speed"], arrays["active"],
+                    highlight=arrays["kind"][0] == AV, title=title, path=args.out / "speed.png")
+    (args.out / "metrics.json").write_text(json.dumps(result, indent=2))
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:>22}: {v:.4g}" if isinstance(v, float) else f"{k:>22}: {v}")
+        print(f"{'written':>22}: {args.out}/trajectory.npz, timespace.png, speed.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
