@@ -176,6 +176,7 @@ def open_road(
     starts = np.asarray([s for s, _ in limits], np.float32)
     if starts[0] != 0.0 or np.any(np.diff(starts) <= 0):
         raise ValueError(f"speed-limit segments must start at 0 and increase, got {limits}")
+    sim_options.setdefault("av_controller", "external" if av_fraction > 0 else "human")
     sim = Simulator(Network("open", num_slots), human_model=human_model, **sim_options)
     human = {"a": 1.3, "b": 2.0, **(human or {})} if human_model == "idm" else human or {}
     params = SimParams(

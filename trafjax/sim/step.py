@@ -159,7 +159,9 @@ def apply_inflow(params: SimParams, state: TrafficState) -> TrafficState:
     """Insert at most one vehicle at x = 0 when the inflow owes one, the next slot is free and the
     gap to the last vehicle is at least ``insert_min_gap + insert_headway * inflow_speed``.
 
-    Inflow vehicles are evenly spaced in time (rate veh/h); the k-th is an AV when
+    Inflow vehicles are evenly spaced in time (rate veh/h). Vehicles that cannot enter (road full
+    at the entry, or no free slot) stay owed and enter as soon as there is room, as SUMO's
+    delayed insertions do; ``inflow_credit`` is that backlog. The k-th vehicle is an AV when
     floor(k p) > floor((k - 1) p) for AV fraction p. They take the driver parameters
     ``params.human``.
     """
