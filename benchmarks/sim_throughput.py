@@ -5,6 +5,8 @@
 Rows:
 - ``trafjax sim``: ``Simulator.step`` (the code every env uses) of all-human rings, vmapped over
   ``batch`` rings, ``steps`` steps in one ``lax.scan``; compile time reported separately;
+- ``trafjax sim x2 dev``: the same batch split over the machine's two cores as two XLA host
+  devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``, set by this script);
 - ``trafjax ring-v0``: the same through ``ring-v0``'s ``env.step`` (1 AV, observation, reward);
 - ``sumo`` and ``flow way``: the same ring in SUMO through libsumo (SUMO's IDM; and IDM computed in
   Python per vehicle, applied through libsumo), if the ``sumo`` extra is installed.
@@ -18,14 +20,19 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
-from trafjax.envs import make
-from trafjax.sim import scenarios
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from jax.sharding import NamedSharding  # noqa: E402
+from jax.sharding import PartitionSpec as P  # noqa: E402
+
+from trafjax.envs import make  # noqa: E402
+from trafjax.sim import scenarios  # noqa: E402
 
 NUM_VEHICLES = 22
 
@@ -39,24 +46,36 @@ def timed(fn, *args):
     return t1 - t0, time.perf_counter() - t1
 
 
-def sim_row(batch: int, steps: int) -> dict:
+def sim_row(batch: int, steps: int, devices: int = 1) -> dict:
+    """All-human rings through ``Simulator.step``; with ``devices`` > 1 the batch is split over
+    that many host devices with ``shard_map`` (one XLA CPU thread each)."""
     scenario, params = scenarios.ring(NUM_VEHICLES, 0, 260.0, noise=0.2, av_controller="human")
     sim = scenario.sim
+    local = batch // devices
 
-    @jax.jit
     def run(key):
+        key = key[0] if key.ndim == 2 else key  # a (1, 2) block of keys under shard_map
         k_init, k_run = jax.random.split(key)
-        state = jax.vmap(lambda k: scenario.init(params, k))(jax.random.split(k_init, batch))
+        state = jax.vmap(lambda k: scenario.init(params, k))(jax.random.split(k_init, local))
 
         def body(s, k):
-            keys = jax.random.split(k, batch)
+            keys = jax.random.split(k, local)
             return jax.vmap(lambda si, ki: sim.step(params, si, ki))(s, keys), None
 
         state, _ = jax.lax.scan(body, state, jax.random.split(k_run, steps))
-        return jnp.mean(state.speed)
+        return jnp.mean(state.speed, keepdims=True)
 
-    first, second = timed(run, jax.random.PRNGKey(0))
-    return row("trafjax sim", batch, steps, first - second, second)
+    keys = jax.random.split(jax.random.PRNGKey(0), devices)
+    if devices > 1:
+        mesh = jax.make_mesh((devices,), ("batch",))
+        run = jax.shard_map(run, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"),
+                            check_vma=False)
+        keys = jax.device_put(keys, NamedSharding(mesh, P("batch")))
+    else:
+        keys = keys[0]
+    first, second = timed(jax.jit(run), keys)
+    name = "trafjax sim" if devices == 1 else f"trafjax sim x{devices} dev"
+    return row(name, batch, steps, first - second, second)
 
 
 def env_row(batch: int, steps: int) -> dict:
@@ -117,9 +136,11 @@ def main(argv=None) -> int:
     for batch in batches:
         steps = args.steps * 10 if batch == 1 else args.steps
         rows.append(sim_row(batch, steps))
+        if batch > 1 and len(jax.devices()) > 1:
+            rows.append(sim_row(batch, steps, devices=len(jax.devices())))
         rows.append(env_row(batch, steps))
     rows += sumo_rows(args.sumo_steps)
-    best = max(r["vehicle_steps_per_s"] for r in rows if r["engine"] == "trafjax sim")
+    best = max(r["vehicle_steps_per_s"] for r in rows if r["engine"].startswith("trafjax sim"))
     sumo = next((r["vehicle_steps_per_s"] for r in rows if r["engine"] == "sumo"), None)
     result = {"rows": rows, "best_vehicle_steps_per_s": best, "sumo_vehicle_steps_per_s": sumo,
               "ratio_vs_sumo": best / sumo if sumo else None,
