@@ -1,0 +1,111 @@
+"""Networks of the flat learners (flax.linen): MLPs, policies, value and Q functions.
+
+Shapes: observations (..., obs_dim), actions (..., act_dim). Continuous actions live in the env's
+Box [low, high]; policies work in [-1, 1] and ``scale_action`` maps to the box.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "elu": nn.elu}
+
+
+class MLP(nn.Module):
+    """Hidden layers of ``hidden`` units with ``activation``, then a linear layer of ``out``."""
+
+    hidden: Sequence[int]
+    out: int
+    activation: str = "tanh"
+    out_scale: float = 1.0  # orthogonal init gain of the last layer
+
+    @nn.compact
+    def __call__(self, x):
+        act = ACTIVATIONS[self.activation]
+        for h in self.hidden:
+            x = act(nn.Dense(h, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian policy: mean = MLP(obs), a state-independent log std.
+
+    Returns (mean, log_std), both (..., act_dim)."""
+
+    hidden: Sequence[int]
+    act_dim: int
+    activation: str = "tanh"
+    init_log_std: float = 0.0
+
+    @nn.compact
+    def __call__(self, obs):
+        mean = MLP(self.hidden, self.act_dim, self.activation, out_scale=0.01)(obs)
+        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
+                             (self.act_dim,))
+        return mean, jnp.broadcast_to(log_std, mean.shape)
+
+
+class DeterministicPolicy(nn.Module):
+    """a = tanh(MLP(obs)) in [-1, 1]."""
+
+    hidden: Sequence[int]
+    act_dim: int
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, obs):
+        return jnp.tanh(MLP(self.hidden, self.act_dim, self.activation)(obs))
+
+
+class ValueNet(nn.Module):
+    """V(obs), a scalar per observation."""
+
+    hidden: Sequence[int]
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, obs):
+        return MLP(self.hidden, 1, self.activation)(obs)[..., 0]
+
+
+class QNet(nn.Module):
+    """Q(obs, action), a scalar per pair."""
+
+    hidden: Sequence[int]
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, obs, action):
+        return MLP(self.hidden, 1, self.activation)(jnp.concatenate([obs, action], -1))[..., 0]
+
+
+def gaussian_log_prob(mean, log_std, x):
+    """Log density of a diagonal Gaussian, summed over the last axis."""
+    z = (x - mean) / jnp.exp(log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def gaussian_entropy(log_std):
+    return jnp.sum(log_std + 0.5 * jnp.log(2.0 * jnp.pi * jnp.e), axis=-1)
+
+
+def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q):
+    """KL(p || q) of diagonal Gaussians, summed over the last axis."""
+    var_p, var_q = jnp.exp(2 * log_std_p), jnp.exp(2 * log_std_q)
+    return jnp.sum(log_std_q - log_std_p + (var_p + (mean_p - mean_q) ** 2) / (2 * var_q) - 0.5,
+                   axis=-1)
+
+
+def sample_gaussian(key, mean, log_std):
+    return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+
+def scale_action(action, low, high):
+    """Map [-1, 1] to [low, high] (clipping first)."""
+    action = jnp.clip(action, -1.0, 1.0)
+    return low + 0.5 * (action + 1.0) * (high - low)

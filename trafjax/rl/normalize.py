@@ -1,0 +1,31 @@
+"""Running observation normalisation, carried in the training state (Welford / Chan updates)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class RunningStats:
+    mean: jnp.ndarray  # (obs_dim,)
+    var: jnp.ndarray  # (obs_dim,)
+    count: jnp.ndarray  # ()
+
+    @classmethod
+    def create(cls, obs_dim: int) -> RunningStats:
+        return cls(jnp.zeros(obs_dim), jnp.ones(obs_dim), jnp.asarray(1e-4, jnp.float32))
+
+    def update(self, batch) -> RunningStats:
+        """Merge a batch (..., obs_dim) of observations."""
+        batch = batch.reshape(-1, batch.shape[-1])
+        n = batch.shape[0]
+        b_mean, b_var = jnp.mean(batch, 0), jnp.var(batch, 0)
+        total = self.count + n
+        delta = b_mean - self.mean
+        mean = self.mean + delta * n / total
+        m2 = self.var * self.count + b_var * n + delta**2 * self.count * n / total
+        return RunningStats(mean, m2 / total, total)
+
+    def normalize(self, obs, clip: float = 10.0):
+        return jnp.clip((obs - self.mean) / jnp.sqrt(self.var + 1e-8), -clip, clip)

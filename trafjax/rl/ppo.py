@@ -1,0 +1,187 @@
+"""Proximal Policy Optimisation (Schulman et al. 2017): clipped objective, GAE, epochs over
+shuffled minibatches, as one compiled loop.
+
+``make_train(PPOConfig(...), env, env_params)`` returns a ``Trainer``; ``trainer(key)`` trains.
+Float fields of the config are traced hyperparameters (``trainer.init(key, hparams)``), so a
+``vmap`` over learning rates compiles once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from trafjax.rl import networks as nets
+from trafjax.rl.normalize import RunningStats
+from trafjax.rl.rollout import collect, mean_episode_return, training_env
+from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    total_steps: int = 3_000_000  # env steps over all envs
+    num_envs: int = 32
+    num_steps: int = 375  # steps per env per iteration
+    num_epochs: int = 10
+    num_minibatches: int = 8
+    gamma: float = 0.999
+    gae_lambda: float = 0.97
+    clip_eps: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    lr: float = 5e-4
+    max_grad_norm: float = 0.5
+    reward_scale: float = 0.01  # rewards are multiplied by this for the value targets
+    init_log_std: float = -0.5
+    policy_hidden: tuple[int, ...] = (100, 50, 25)
+    value_hidden: tuple[int, ...] = (256, 256)
+    activation: str = "tanh"
+    normalize_obs: bool = True
+
+    def __post_init__(self):
+        if self.num_envs * self.num_steps % self.num_minibatches:
+            raise ValueError("num_envs * num_steps must be divisible by num_minibatches")
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_steps // self.steps_per_iteration)
+
+
+@struct.dataclass
+class PPOState:
+    policy: dict
+    value: dict
+    opt_state: optax.OptState
+    obs_stats: RunningStats
+    env_state: object
+    obs: jnp.ndarray
+    key: jnp.ndarray
+    iteration: jnp.ndarray
+    hparams: dict
+
+
+def gae(rewards, values, next_values, terminated, dones, gamma, lam):
+    """Generalised advantage estimates by a reverse ``lax.scan`` over time (axis 0).
+
+    delta_t = r_t + gamma (1 - terminated_t) V(s'_t) - V(s_t);
+    A_t = delta_t + gamma lam (1 - done_t) A_{t+1}, done = terminated or truncated, so truncated
+    episodes bootstrap from V of their last observation. Returns (advantages, value targets).
+    """
+    deltas = rewards + gamma * (1.0 - terminated) * next_values - values
+
+    def back(carry, x):
+        delta, done = x
+        adv = delta + gamma * lam * (1.0 - done) * carry
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(deltas[0]), (deltas, dones), reverse=True)
+    return adv, adv + values
+
+
+def make_train(config: PPOConfig, env, env_params) -> Trainer:
+    check_config_type(config, PPOConfig)
+    venv = training_env(env, config.num_envs)
+    space = env.action_space(env_params)
+    low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+    act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
+    policy_net = nets.GaussianPolicy(config.policy_hidden, act_dim, config.activation,
+                                     config.init_log_std)
+    value_net = nets.ValueNet(config.value_hidden, config.activation)
+
+    def optimizer(hp):
+        return optax.chain(optax.clip_by_global_norm(hp["max_grad_norm"]),
+                           optax.adam(hp["lr"], eps=1e-5))
+
+    def norm(stats, obs):
+        return stats.normalize(obs) if config.normalize_obs else obs
+
+    def init(key, hparams):
+        k_pi, k_v, k_env, key = jax.random.split(key, 4)
+        dummy = jnp.zeros((obs_dim,))
+        params = {"policy": policy_net.init(k_pi, dummy), "value": value_net.init(k_v, dummy)}
+        obs, env_state = venv.reset(k_env, env_params)
+        return PPOState(params["policy"], params["value"], optimizer(hparams).init(params),
+                        RunningStats.create(obs_dim), env_state, obs, key,
+                        jnp.zeros((), jnp.int32), hparams)
+
+    def iteration(state: PPOState):
+        hp = state.hparams
+
+        def act(k, obs):
+            mean, log_std = policy_net.apply(state.policy, norm(state.obs_stats, obs))
+            raw = nets.sample_gaussian(k, mean, log_std)
+            return nets.scale_action(raw, low, high), {"raw": raw, "log_prob":
+                                                       nets.gaussian_log_prob(mean, log_std, raw)}
+
+        env_state, obs, key, tr = collect(venv, env_params, state.env_state, state.obs,
+                                          state.key, act, config.num_steps)
+        value = lambda o: value_net.apply(state.value, norm(state.obs_stats, o))  # noqa: E731
+        terminated = tr.terminated.astype(jnp.float32)
+        dones = (tr.terminated | tr.truncated).astype(jnp.float32)
+        adv, targets = gae(tr.reward * hp["reward_scale"], value(tr.obs), value(tr.next_obs),
+                           terminated, dones, hp["gamma"], hp["gae_lambda"])
+        batch = {"obs": norm(state.obs_stats, tr.obs), "raw": tr.extras["raw"],
+                 "log_prob": tr.extras["log_prob"], "adv": adv, "target": targets}
+        batch = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batch)
+        params = {"policy": state.policy, "value": state.value}
+        tx = optimizer(hp)
+
+        def loss_fn(params, mb):
+            mean, log_std = policy_net.apply(params["policy"], mb["obs"])
+            log_prob = nets.gaussian_log_prob(mean, log_std, mb["raw"])
+            ratio = jnp.exp(log_prob - mb["log_prob"])
+            a = (mb["adv"] - mb["adv"].mean()) / (mb["adv"].std() + 1e-8)
+            clipped = jnp.clip(ratio, 1.0 - hp["clip_eps"], 1.0 + hp["clip_eps"])
+            pg_loss = -jnp.mean(jnp.minimum(ratio * a, clipped * a))
+            v_pred = value_net.apply(params["value"], mb["obs"])
+            v_loss = 0.5 * jnp.mean((v_pred - mb["target"]) ** 2)
+            entropy = jnp.mean(nets.gaussian_entropy(log_std))
+            total = pg_loss + hp["vf_coef"] * v_loss - hp["ent_coef"] * entropy
+            approx_kl = jnp.mean((ratio - 1.0) - jnp.log(ratio))
+            return total, {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
+                           "approx_kl": approx_kl}
+
+        def epoch(carry, k):
+            params, opt_state = carry
+            perm = jax.random.permutation(k, config.steps_per_iteration)
+            mbs = jax.tree.map(lambda x: x[perm].reshape((config.num_minibatches, -1)
+                                                         + x.shape[1:]), batch)
+
+            def minibatch(carry, mb):
+                params, opt_state = carry
+                grads, info = jax.grad(loss_fn, has_aux=True)(params, mb)
+                updates, opt_state = tx.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), info
+
+            return jax.lax.scan(minibatch, (params, opt_state), mbs)
+
+        key, k_epochs = jax.random.split(key)
+        (params, opt_state), info = jax.lax.scan(
+            epoch, (params, state.opt_state), jax.random.split(k_epochs, config.num_epochs))
+        obs_stats = state.obs_stats.update(tr.obs) if config.normalize_obs else state.obs_stats
+        new_state = state.replace(policy=params["policy"], value=params["value"],
+                                  opt_state=opt_state, obs_stats=obs_stats, env_state=env_state,
+                                  obs=obs, key=key, iteration=state.iteration + 1)
+        metrics = {k: jnp.mean(v) for k, v in info.items()}
+        metrics["env_steps"] = (state.iteration + 1) * config.steps_per_iteration
+        metrics["mean_return"] = mean_episode_return(tr)
+        return new_state, metrics
+
+    def policy(state: PPOState):
+        def act(obs):
+            mean, _ = policy_net.apply(state.policy, norm(state.obs_stats, obs))
+            return nets.scale_action(mean, low, high)
+
+        return act
+
+    return Trainer(init, iteration, policy, config.num_iterations, config.steps_per_iteration,
+                   hyperparameters(config))

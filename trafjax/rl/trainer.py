@@ -1,0 +1,55 @@
+"""The contract every training algorithm fulfils, and the pure ``train(key)`` built from it.
+
+An algorithm's ``make_train(config, env, env_params)`` returns a ``Trainer``:
+
+- ``init(key, hparams) -> state``: the whole training state (networks, optimiser, env states,
+  buffers, keys, counters) as one pytree;
+- ``iteration(state) -> (state, metrics)``: one collect + update iteration, pure and jittable;
+  ``metrics`` is a dict of scalars (``env_steps`` and ``mean_return`` at least);
+- ``policy(state) -> act(obs) -> action``: the deterministic policy of a state, for evaluation.
+
+``trainer(key)`` is the pure ``train(key)`` of DESIGN.md: ``init`` then ``num_iterations``
+iterations in one ``lax.scan``. ``jax.vmap(trainer)(keys)`` runs seeds; floats of the config are
+traced *hyperparameters* (``hparams``), so ``jax.vmap(trainer)(keys, hparams)`` sweeps them with
+one compilation. The shared outer loop (``trafjax.runner``) calls the same ``init`` and
+``iteration`` in compiled chunks, with logging and checkpoints in between.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+
+def hyperparameters(config) -> dict[str, jnp.ndarray]:
+    """The float fields of a config dataclass, as float32 scalars: the traced hyperparameters."""
+    return {f.name: jnp.float32(getattr(config, f.name)) for f in dataclasses.fields(config)
+            if isinstance(getattr(config, f.name), float)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    init: Callable[..., Any]
+    iteration: Callable[[Any], tuple[Any, dict]]
+    policy: Callable[[Any], Callable]
+    num_iterations: int
+    steps_per_iteration: int
+    default_hparams: dict
+
+    def __call__(self, key, hparams: dict | None = None):
+        """-> (final state, metrics with a leading iteration axis)."""
+        state = self.init(key, self.default_hparams if hparams is None else hparams)
+        return self.run(state, self.num_iterations)
+
+    def run(self, state, num_iterations: int):
+        """``num_iterations`` iterations in one ``lax.scan``."""
+        return jax.lax.scan(lambda s, _: self.iteration(s), state, None, length=num_iterations)
+
+
+def check_config_type(config, cls):
+    if not isinstance(config, cls):
+        raise TypeError(f"expected a {cls.__name__}, got {type(config).__name__}")
