@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +23,7 @@ import numpy as np
 
 from trafjax.envs import make, registered
 from trafjax.envs.ring import RingEnv, RingParams
-from trafjax.sim import energy, metrics, models, scenarios
+from trafjax.sim import energy, metrics, models, plot, scenarios
 from trafjax.sim.step import Frame
 
 CONTROLLERS = ("human", "follower_stopper", "pi_saturation")
@@ -86,29 +87,58 @@ def episode_metrics(env: RingEnv, params: RingParams, frames: Frame) -> dict:
     }
 
 
-def evaluate_lengths(env: RingEnv, params: RingParams, lengths, seeds: int, key, policy=None):
+def evaluate_lengths(env: RingEnv, params: RingParams, lengths, seeds: int, key,
+                     policy_of=None, states=None):
     """Per-length metrics averaged over ``seeds`` episodes: all lengths and seeds run as one
-    vmapped, compiled program. Returns a list of dicts (one per length)."""
+    vmapped, compiled program. Returns a list of dicts (one per length).
+
+    With trained ``states`` (a leading axis of training seeds) and ``policy_of(state) -> policy``,
+    every training seed's policy drives ``seeds`` episodes per length; the means are over all of
+    them and ``per_seed_mean_speed`` lists each training seed's mean.
+    """
     lengths = jnp.asarray(lengths, jnp.int32)
 
-    def one(length, k):
+    def one(length, k, state):
         p = params.replace(length_min=length, length_max=length)
+        policy = None if state is None else policy_of(state)
         return episode_metrics(env, p, run_episode(env, p, k, policy))
 
+    def per_policy(length, keys, state):
+        return jax.vmap(one, in_axes=(None, 0, None))(length, keys, state)
+
     keys = jax.random.split(key, (lengths.shape[0], seeds))
-    per_seed = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0))))(lengths, keys)
+    if states is None:
+        per = jax.jit(jax.vmap(lambda L, k: per_policy(L, k, None)))(lengths, keys)
+        per = jax.tree.map(lambda x: x[:, None], per)  # (lengths, 1 policy, seeds)
+    else:
+        over_states = jax.vmap(per_policy, in_axes=(None, None, 0))
+        per = jax.jit(jax.vmap(over_states, in_axes=(0, 0, None)))(lengths, keys, states)
     v_star = jax.vmap(lambda L: uniform_flow_speed(env, params, L))(lengths)
     rows = []
     for i, length in enumerate(np.asarray(lengths)):
-        rows.append({
+        row = {
             "length": int(length),
-            "mean_speed": float(jnp.mean(per_seed["mean_speed"][i])),
+            "mean_speed": float(jnp.mean(per["mean_speed"][i])),
             "uniform_flow_speed": float(v_star[i]),
-            "mpg": float(jnp.mean(per_seed["mpg"][i])),
-            "mean_abs_accel": float(jnp.mean(per_seed["mean_abs_accel"][i])),
-            "collisions": int(jnp.sum(per_seed["collisions"][i])),
-        })
+            "mpg": float(jnp.mean(per["mpg"][i])),
+            "mean_abs_accel": float(jnp.mean(per["mean_abs_accel"][i])),
+            "collisions": int(jnp.sum(per["collisions"][i])),
+        }
+        if states is not None:
+            row["per_seed_mean_speed"] = [float(x) for x in jnp.mean(per["mean_speed"][i], -1)]
+        rows.append(row)
     return rows
+
+
+def policy_timespace(env: RingEnv, params: RingParams, policy, path, length: int = 260,
+                     title: str = "", seed: int = 0):
+    """Time-space diagram of one episode at ring length ``length`` driven by ``policy``."""
+    fixed = params.replace(length_min=length, length_max=length)
+    frames = jax.jit(lambda k: run_episode(env, fixed, k, policy))(jax.random.PRNGKey(seed))
+    plot.time_space_diagram(np.asarray(frames.time), np.asarray(frames.position),
+                            np.asarray(frames.speed), np.asarray(frames.active),
+                            ring_length=float(length), max_speed=8.0,
+                            title=f"{title} (L = {length} m)".strip(), path=path)
 
 
 def controller_env(env_name: str, controller: str, fs_variant: str, calibration_length: float,
@@ -120,11 +150,26 @@ def controller_env(env_name: str, controller: str, fs_variant: str, calibration_
     return env, params.replace(sim=params.sim.replace(follower_stopper=fs.replace(U=u)))
 
 
+def evaluate_run(run_dir, lengths, episodes: int, key):
+    """``evaluate_lengths`` with the trained policies of a run folder (every training seed)."""
+    from trafjax import runner
+
+    run = runner.load_run(run_dir)
+    if not isinstance(run.env, RingEnv):
+        raise FileNotFoundError(f"{run_dir}: trained on {run.experiment.env}, not a ring env")
+    states = runner.restore_final_states(run, run_dir)
+    rows = evaluate_lengths(run.env, run.env_params, lengths, episodes, key,
+                            policy_of=run.trainer.policy, states=states)
+    return rows, f"{run.experiment.algorithm} ({run.experiment.name})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m trafjax.evaluate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="ring-v0", help=f"one of: {', '.join(registered())}")
     p.add_argument("--controller", choices=CONTROLLERS, default="human")
+    p.add_argument("--run", type=Path, default=None,
+                   help="a training run folder: its trained policies drive the AV")
     p.add_argument("--lengths", default="220:270:10", help="START:STOP:STEP (inclusive), m")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="base random seed")
@@ -146,15 +191,22 @@ def main(argv=None) -> int:
         lengths = parse_lengths(args.lengths)
     except ValueError as err:
         parser.error(str(err))
-    env, params = controller_env(args.env, args.controller, args.fs_variant,
-                                 args.calibration_length)
-    rows = evaluate_lengths(env, params, lengths, args.seeds, jax.random.PRNGKey(args.seed))
+    key = jax.random.PRNGKey(args.seed)
+    if args.run is not None:
+        try:
+            rows, label = evaluate_run(args.run, lengths, args.seeds, key)
+        except FileNotFoundError as err:
+            parser.error(str(err))
+    else:
+        env, params = controller_env(args.env, args.controller, args.fs_variant,
+                                     args.calibration_length)
+        rows, label = evaluate_lengths(env, params, lengths, args.seeds, key), args.controller
     for row in rows:
-        row["controller"] = args.controller
+        row["controller"] = label
     if args.json:
         print(json.dumps(rows))
         return 0
-    print(f"controller {args.controller}, {args.seeds} seeds, metrics over the last "
+    print(f"controller {label}, {args.seeds} seeds, metrics over the last "
           f"{WINDOW_S:.0f} s")
     print(f"{'L (m)':>6} {'mean v':>8} {'v*(L)':>8} {'v/v*':>6} {'mpg':>7} {'|a|':>7} {'coll':>5}")
     for r in rows:

@@ -148,14 +148,33 @@ def _select(done, new, old):
     return jax.tree.map(pick, new, old)
 
 
+SYNC_AXIS = "seeds"
+"""Name of the vmapped axis of replicas (training seeds, grid points) that reset together."""
+
+
+def any_across_replicas(flag, axis_name: str = SYNC_AXIS):
+    """``flag`` OR-ed over the vmapped axis ``axis_name`` when one is bound (else ``flag``).
+
+    Under ``jax.vmap(..., axis_name=SYNC_AXIS)`` the result is the same for every replica, so a
+    ``lax.cond`` on it stays a real branch instead of becoming a select that runs both sides.
+    """
+    try:
+        return jax.lax.psum(flag.astype(jnp.int32), axis_name) > 0
+    except NameError:  # no such vmapped axis in scope: trace-time, static
+        return flag
+
+
 @dataclasses.dataclass(frozen=True)
 class AutoReset(Wrapper):
     """Reset finished episodes inside ``step``; the returned obs is then the new episode's first
     and ``info["final_obs"]`` holds the last obs of the finished one.
 
     The reset runs under ``lax.cond`` on "any env done", so on a ``Vmap``-ed batch whose episodes
-    end together (fixed horizons) it costs one reset per episode, not one per step. (Vmapping an
-    ``AutoReset`` instead turns the cond into a select that resets every step: wrap the batch.)
+    end together (fixed horizons) it costs one reset per episode, not one per step. Under a vmap
+    over replicas (seeds), a batched predicate would turn the cond into a select that resets every
+    step (750 warm-up steps per step on ``ring-v0``); vmap replicas with
+    ``axis_name=SYNC_AXIS`` and the predicate is taken over all of them. (For the same reason,
+    wrap the batch: do not vmap an ``AutoReset``.)
     """
 
     def step(self, key, state, action, params):
@@ -169,7 +188,8 @@ class AutoReset(Wrapper):
             obs_r, state_r = self.env.reset(key_reset, params)
             return _select(done, obs_r, obs), _select(done, state_r, state)
 
-        new_obs, new_state = jax.lax.cond(jnp.any(done), reset, lambda _: (obs, state), None)
+        new_obs, new_state = jax.lax.cond(any_across_replicas(jnp.any(done)), reset,
+                                          lambda _: (obs, state), None)
         info = {**info, "final_obs": obs}
         return new_obs, new_state, reward, terminated, truncated, info
 

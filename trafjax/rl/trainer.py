@@ -9,10 +9,13 @@ An algorithm's ``make_train(config, env, env_params)`` returns a ``Trainer``:
 - ``policy(state) -> act(obs) -> action``: the deterministic policy of a state, for evaluation.
 
 ``trainer(key)`` is the pure ``train(key)`` of DESIGN.md: ``init`` then ``num_iterations``
-iterations in one ``lax.scan``. ``jax.vmap(trainer)(keys)`` runs seeds; floats of the config are
-traced *hyperparameters* (``hparams``), so ``jax.vmap(trainer)(keys, hparams)`` sweeps them with
-one compilation. The shared outer loop (``trafjax.runner``) calls the same ``init`` and
-``iteration`` in compiled chunks, with logging and checkpoints in between.
+iterations in one ``lax.scan``. ``jax.vmap(trainer, axis_name=SYNC_AXIS)(keys)`` runs seeds;
+floats of the config are traced *hyperparameters* (``hparams``), so
+``jax.vmap(trainer, axis_name=SYNC_AXIS)(keys, hparams)`` sweeps them with one compilation. (The
+axis name lets the replicas' episode resets stay one real ``lax.cond``; without it the vmap is
+correct but resets every step, see ``envs.base.AutoReset``.) The shared outer loop
+(``trafjax.runner``) calls the same ``init`` and ``iteration`` in compiled chunks, with logging
+and checkpoints in between.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from trafjax.envs.base import SYNC_AXIS
+
 
 def hyperparameters(config) -> dict[str, jnp.ndarray]:
     """The float fields of a config dataclass, as float32 scalars: the traced hyperparameters."""
@@ -31,7 +36,7 @@ def hyperparameters(config) -> dict[str, jnp.ndarray]:
             if isinstance(getattr(config, f.name), float)}
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)  # hashed by identity, so jax.jit(trainer) works
 class Trainer:
     init: Callable[..., Any]
     iteration: Callable[[Any], tuple[Any, dict]]
@@ -39,6 +44,13 @@ class Trainer:
     num_iterations: int
     steps_per_iteration: int
     default_hparams: dict
+
+    def vmap_seeds(self, keys, hparams: dict | None = None):
+        """Train one replica per key, vmapped over ``SYNC_AXIS``. ``hparams``: None (the config's
+        values for all) or a dict whose leaves have the same leading axis as ``keys``."""
+        if hparams is None:
+            return jax.vmap(lambda k: self(k), axis_name=SYNC_AXIS)(keys)
+        return jax.vmap(self.__call__, axis_name=SYNC_AXIS)(keys, hparams)
 
     def __call__(self, key, hparams: dict | None = None):
         """-> (final state, metrics with a leading iteration axis)."""

@@ -1,0 +1,323 @@
+"""Twin Delayed DDPG (TD3; Fujimoto, van Hoof and Meger 2018) as one compiled loop.
+
+``make_train(TD3Config(...), env, env_params)`` returns a ``Trainer``; ``trainer(key)`` trains.
+Float fields of the config are traced hyperparameters (``trainer.init(key, hparams)``).
+
+Actions live in [-1, 1] inside the learner (actor output, replay buffer, critic input, noise) and
+are mapped to the env's box by ``scale_action`` only when stepping the env, so every noise scale
+is in units of the half-range of the action box. The pieces (``td3_targets``, ``critic_loss``,
+``actor_loss``, ``update_critic``, ``update_actor``, ``polyak``) are module-level pure functions
+of arrays and apply functions, for reuse by the hierarchical learners (a manager and a
+goal-conditioned worker are two TD3 learners on their own observations and buffers).
+
+Twin critics are one pytree of stacked parameters (leading axis 2) evaluated with ``jax.vmap``,
+so both share one optimiser state and their first layers fuse into one matmul.
+
+One iteration is ``steps_per_iter`` steps of the ``num_envs`` envs. They run in *units*: collect
+``train_freq * u`` steps with exploration noise, add them to the buffer, then ``gradient_steps * u``
+gradient steps, where ``u`` is the smallest number of phases whose gradient steps are a multiple of
+``policy_delay``; the delay is then a static schedule (each group of ``policy_delay`` critic
+updates ends with one actor and target update), not a traced branch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from trafjax.rl import networks as nets
+from trafjax.rl import replay
+from trafjax.rl.normalize import RunningStats
+from trafjax.rl.rollout import collect, mean_episode_return, training_env
+from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
+
+NUM_CRITICS = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3Config:
+    total_steps: int = 1_000_000  # env steps over all envs
+    num_envs: int = 1
+    steps_per_iter: int = 1_000  # steps of each env per iteration
+    train_freq: int = 1  # steps of each env between gradient phases
+    gradient_steps: int = 1  # gradient steps per phase (of num_envs * train_freq env steps)
+    random_steps: int = 10_000  # env steps (all envs) with uniform random actions; updates start
+    buffer_size: int = 200_000
+    batch_size: int = 128
+    gamma: float = 0.99
+    tau: float = 5e-3  # Polyak rate of the target networks
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    policy_delay: int = 2  # critic updates per actor and target update
+    target_noise: float = 0.2  # target policy smoothing std, in half-ranges of the action box
+    target_noise_clip: float = 0.5  # in half-ranges
+    exploration_noise: float = 0.1  # Gaussian std, in half-ranges
+    reward_scale: float = 1.0  # rewards are multiplied by this for the TD targets
+    huber: bool = True  # Huber (delta 1) critic loss, else squared error
+    actor_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    activation: str = "relu"
+    normalize_obs: bool = False
+
+    def __post_init__(self):
+        for name in ("num_envs", "steps_per_iter", "train_freq", "gradient_steps", "batch_size",
+                     "policy_delay", "buffer_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.steps_per_iter % self.unit_steps:
+            raise ValueError(f"steps_per_iter ({self.steps_per_iter}) must be a multiple of "
+                             f"{self.unit_steps} (train_freq times the phases per policy delay)")
+        if self.num_envs * self.unit_steps > self.buffer_size:
+            raise ValueError("buffer_size is smaller than one unit of collected transitions")
+
+    @property
+    def _phases_per_unit(self) -> int:
+        return self.policy_delay // math.gcd(self.policy_delay, self.gradient_steps)
+
+    @property
+    def unit_steps(self) -> int:
+        """Steps of each env collected per unit."""
+        return self.train_freq * self._phases_per_unit
+
+    @property
+    def unit_gradient_steps(self) -> int:
+        """Gradient steps per unit: a multiple of ``policy_delay``."""
+        return self.gradient_steps * self._phases_per_unit
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.steps_per_iter
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_steps // self.steps_per_iteration)
+
+
+@struct.dataclass
+class TD3State:
+    actor: dict
+    critic: dict  # twin critics: every leaf has a leading axis of NUM_CRITICS
+    target_actor: dict
+    target_critic: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    buffer: replay.ReplayBuffer  # items: see ``replay_item``
+    obs_stats: RunningStats
+    env_state: object
+    obs: jnp.ndarray  # (num_envs, obs_dim)
+    key: jnp.ndarray
+    env_steps: jnp.ndarray  # () int32, env steps so far over all envs
+    hparams: dict
+
+
+def replay_item(obs, action, reward, terminated, next_obs) -> dict:
+    """What TD3 stores per transition: obs and next_obs (..., obs_dim) raw observations, action
+    (..., act_dim) in [-1, 1], reward (...,), terminated (...,) as float32 (1: no bootstrap)."""
+    return {"obs": obs, "action": action, "reward": reward,
+            "terminated": terminated.astype(jnp.float32), "next_obs": next_obs}
+
+
+def twin_q(critic_net, params, obs, action):
+    """Q_i(obs, action) of every critic of stacked ``params`` -> (NUM_CRITICS, ...)."""
+    return jax.vmap(critic_net.apply, in_axes=(0, None, None))(params, obs, action)
+
+
+def first_critic(params):
+    """The parameters of critic 0 (Q1, the one the actor ascends) of stacked ``params``."""
+    return jax.tree.map(lambda p: p[0], params)
+
+
+def polyak(target, online, tau):
+    """target <- target + tau (online - target), leaf-wise."""
+    return jax.tree.map(lambda t, o: t + tau * (o - t), target, online)
+
+
+def td3_targets(key, target_actor_fn: Callable, target_critic_fn: Callable, next_obs, reward,
+                terminated, gamma, noise, noise_clip):
+    """Clipped double-Q targets with target policy smoothing.
+
+    y = r + gamma (1 - terminated) min_i Q'_i(s', clip(pi'(s') + clip(eps, -c, c), -1, 1)),
+    eps ~ N(0, noise^2). ``target_actor_fn(next_obs) -> (B, act_dim)`` in [-1, 1];
+    ``target_critic_fn(obs, action) -> (NUM_CRITICS, B)``; next_obs (B, obs_dim), reward and
+    terminated (B,). Truncated episodes bootstrap: only ``terminated`` cuts. Returns y (B,),
+    without gradient.
+    """
+    action = target_actor_fn(next_obs)
+    eps = jnp.clip(noise * jax.random.normal(key, action.shape), -noise_clip, noise_clip)
+    q = target_critic_fn(next_obs, jnp.clip(action + eps, -1.0, 1.0))
+    return jax.lax.stop_gradient(reward + gamma * (1.0 - terminated) * jnp.min(q, axis=0))
+
+
+def critic_loss(critic_params, critic_fn: Callable, obs, action, target, huber: bool):
+    """Sum over critics of the batch-mean Huber (delta 1) or half squared TD error.
+
+    ``critic_fn(params, obs, action) -> (NUM_CRITICS, B)``; obs (B, obs_dim), action
+    (B, act_dim), target (B,). Returns (loss, Q of every critic (NUM_CRITICS, B)).
+    """
+    q = critic_fn(critic_params, obs, action)
+    err = q - target
+    per = optax.huber_loss(err) if huber else 0.5 * err**2
+    return jnp.sum(jnp.mean(per, axis=-1)), q
+
+
+def actor_loss(actor_params, actor_fn: Callable, q_fn: Callable, obs):
+    """-mean_B Q1(obs, pi(obs)): ``actor_fn(params, obs) -> (B, act_dim)``,
+    ``q_fn(obs, action) -> (B,)`` with the critic held fixed."""
+    return -jnp.mean(q_fn(obs, actor_fn(actor_params, obs)))
+
+
+def gradient_step(loss_fn: Callable, params, opt_state, tx: optax.GradientTransformation):
+    """One optimiser step on ``loss_fn(params) -> (loss, aux)``; -> (params, opt_state, loss,
+    aux)."""
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss, aux
+
+
+def update_critic(critic_params, opt_state, tx, critic_fn: Callable, obs, action, target,
+                  huber: bool):
+    """One step of ``critic_loss``; -> (params, opt_state, {"critic_loss", "q_mean"}), q_mean
+    the mean Q1 of the batch before the step."""
+    params, opt_state, loss, q = gradient_step(
+        lambda p: critic_loss(p, critic_fn, obs, action, target, huber), critic_params,
+        opt_state, tx)
+    return params, opt_state, {"critic_loss": loss, "q_mean": jnp.mean(q[0])}
+
+
+def update_actor(actor_params, opt_state, tx, actor_fn: Callable, q_fn: Callable, obs):
+    """One step of ``actor_loss``; -> (params, opt_state, {"actor_loss"})."""
+    params, opt_state, loss, _ = gradient_step(
+        lambda p: (actor_loss(p, actor_fn, q_fn, obs), None), actor_params, opt_state, tx)
+    return params, opt_state, {"actor_loss": loss}
+
+
+def _select(flag, new, old):
+    """Leaf-wise ``new if flag else old`` for a scalar traced ``flag``."""
+    return jax.tree.map(lambda n, o: jnp.where(flag, n, o), new, old)
+
+
+def _copy(tree):
+    """Fresh buffers, so a donated state never aliases its inputs or another of its fields."""
+    return jax.tree.map(lambda x: jnp.array(x, copy=True), tree)
+
+
+def make_train(config: TD3Config, env, env_params) -> Trainer:
+    check_config_type(config, TD3Config)
+    venv = training_env(env, config.num_envs)
+    space = env.action_space(env_params)
+    low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+    act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
+    actor_net = nets.DeterministicPolicy(config.actor_hidden, act_dim, config.activation)
+    critic_net = nets.QNet(config.critic_hidden, config.activation)
+    critic_fn = lambda p, o, a: twin_q(critic_net, p, o, a)  # noqa: E731
+    delay = config.policy_delay
+
+    def optimizers(hp):
+        return optax.adam(hp["actor_lr"]), optax.adam(hp["critic_lr"])
+
+    def norm(stats, obs):
+        return stats.normalize(obs) if config.normalize_obs else obs
+
+    def init(key, hparams):
+        k_actor, k_critic, k_env, key = jax.random.split(key, 4)
+        obs0, act0 = jnp.zeros((obs_dim,)), jnp.zeros((act_dim,))
+        actor = actor_net.init(k_actor, obs0)
+        critic = jax.vmap(critic_net.init, in_axes=(0, None, None))(
+            jax.random.split(k_critic, NUM_CRITICS), obs0, act0)
+        actor_tx, critic_tx = optimizers(hparams)
+        obs, env_state = venv.reset(k_env, env_params)
+        example = replay_item(obs0, act0, jnp.zeros(()), jnp.zeros((), bool), obs0)
+        return TD3State(actor, critic, _copy(actor), _copy(critic), actor_tx.init(actor),
+                        critic_tx.init(critic), replay.init(example, config.buffer_size),
+                        RunningStats.create(obs_dim), env_state, obs, key,
+                        jnp.zeros((), jnp.int32), _copy(hparams))
+
+    def started(state: TD3State):
+        """Updates are masked out until ``random_steps`` env steps and a batch are stored."""
+        return (state.env_steps >= config.random_steps) & (state.buffer.size >= config.batch_size)
+
+    def critic_step(state: TD3State, _):
+        """One critic update on a fresh batch; -> (state, (info, the batch's normalised obs))."""
+        hp = state.hparams
+        key, k_sample, k_noise = jax.random.split(state.key, 3)
+        batch = replay.sample(state.buffer, k_sample, config.batch_size)
+        obs, next_obs = norm(state.obs_stats, batch["obs"]), norm(state.obs_stats,
+                                                                   batch["next_obs"])
+        target = td3_targets(
+            k_noise, lambda o: actor_net.apply(state.target_actor, o),
+            lambda o, a: critic_fn(state.target_critic, o, a), next_obs,
+            batch["reward"] * hp["reward_scale"], batch["terminated"], hp["gamma"],
+            hp["target_noise"], hp["target_noise_clip"])
+        critic, critic_opt, info = update_critic(state.critic, state.critic_opt,
+                                                 optimizers(hp)[1], critic_fn, obs,
+                                                 batch["action"], target, config.huber)
+        critic, critic_opt = _select(started(state), (critic, critic_opt),
+                                     (state.critic, state.critic_opt))
+        return state.replace(critic=critic, critic_opt=critic_opt, key=key), (info, obs)
+
+    def delay_group(state: TD3State, _):
+        """``policy_delay`` critic updates, then one actor update (on the last critic batch,
+        against the updated Q1) and one Polyak update of both targets."""
+        state, (info, obs) = jax.lax.scan(critic_step, state, None, length=delay)
+        hp = state.hparams
+        q1 = first_critic(state.critic)
+        actor, actor_opt, actor_info = update_actor(
+            state.actor, state.actor_opt, optimizers(hp)[0], actor_net.apply,
+            lambda o, a: critic_net.apply(q1, o, a), obs[-1])
+        new = {"actor": actor, "actor_opt": actor_opt,
+               "target_actor": polyak(state.target_actor, actor, hp["tau"]),
+               "target_critic": polyak(state.target_critic, state.critic, hp["tau"])}
+        new = _select(started(state), new, {k: getattr(state, k) for k in new})
+        return state.replace(**new), {**info, **actor_info}
+
+    def unit(state: TD3State, _):
+        """Collect ``unit_steps`` steps of every env, store them, then the gradient steps."""
+        hp = state.hparams
+        uniform = state.env_steps < config.random_steps
+
+        def act(k, obs):
+            k_noise, k_uniform = jax.random.split(k)
+            mean = actor_net.apply(state.actor, norm(state.obs_stats, obs))
+            noisy = jnp.clip(mean + hp["exploration_noise"] * jax.random.normal(
+                k_noise, mean.shape), -1.0, 1.0)
+            raw = jnp.where(uniform, jax.random.uniform(k_uniform, mean.shape, minval=-1.0,
+                                                        maxval=1.0), noisy)
+            return nets.scale_action(raw, low, high), {"raw": raw}
+
+        env_state, obs, key, tr = collect(venv, env_params, state.env_state, state.obs,
+                                          state.key, act, config.unit_steps)
+        items = replay_item(tr.obs, tr.extras["raw"], tr.reward, tr.terminated, tr.next_obs)
+        items = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), items)
+        obs_stats = state.obs_stats.update(tr.obs) if config.normalize_obs else state.obs_stats
+        state = state.replace(
+            buffer=replay.add_batch(state.buffer, items), obs_stats=obs_stats,
+            env_state=env_state, obs=obs, key=key,
+            env_steps=state.env_steps + config.unit_steps * config.num_envs)
+        state, info = jax.lax.scan(delay_group, state, None,
+                                   length=config.unit_gradient_steps // delay)
+        return state, (tr, info)
+
+    def iteration(state: TD3State):
+        state, (tr, info) = jax.lax.scan(unit, state, None,
+                                         length=config.steps_per_iter // config.unit_steps)
+        metrics = {k: jnp.mean(v) for k, v in info.items()}
+        metrics["env_steps"] = state.env_steps
+        metrics["mean_return"] = mean_episode_return(tr)
+        return state, metrics
+
+    def policy(state: TD3State):
+        def act(obs):
+            return nets.scale_action(actor_net.apply(state.actor, norm(state.obs_stats, obs)),
+                                     low, high)
+
+        return act
+
+    return Trainer(init, iteration, policy, config.num_iterations, config.steps_per_iteration,
+                   hyperparameters(config))

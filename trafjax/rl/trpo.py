@@ -1,0 +1,284 @@
+"""Trust Region Policy Optimisation (Schulman et al. 2015) as Flow's ring experiments ran it
+(rllab, thesis Ch. 3.2.2): KL step 0.01, gamma 0.999, a linear feature baseline, a diagonal
+Gaussian MLP policy (32, 32, 32) tanh; one compiled loop.
+
+Each iteration collects ``num_steps`` steps of ``num_envs`` envs, forms advantages from the
+baseline (GAE; lambda 1 gives rllab's plain discounted returns minus the baseline), standardises
+them, and takes one natural-gradient step: the surrogate gradient g, the direction x = F^-1 g by
+conjugate gradient on Fisher-vector products (F the Hessian of the mean KL, plus damping), the
+step sqrt(2 max_kl / x^T F x) x, shrunk by ``backtrack_coeff`` until the mean KL is within
+``max_kl`` and the surrogate improves (else the policy is kept). Then the baseline is refitted.
+
+Returns-to-go bootstrap from the baseline (the one fitted on the previous batch, as rllab predicts
+before it fits) wherever a collected segment stops: at the end of the batch, and at time-limit
+truncations (the time limit is treated as a cut of an unbounded task, as ``ppo.gae`` does; rllab
+instead ends paths there with no bootstrap). Terminations (collisions) do not bootstrap.
+
+``make_train(TRPOConfig(...), env, env_params)`` returns a ``Trainer``; float fields of the config
+are traced hyperparameters (``trainer.init(key, hparams)``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax.flatten_util import ravel_pytree
+
+from trafjax.rl import networks as nets
+from trafjax.rl.baseline import linear_baseline, value_baseline
+from trafjax.rl.normalize import RunningStats
+from trafjax.rl.ppo import gae
+from trafjax.rl.rollout import collect, mean_episode_return, training_env
+from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
+
+BASELINES = ("linear", "value")
+
+
+@dataclasses.dataclass(frozen=True)
+class TRPOConfig:
+    total_steps: int = 6_000_000  # env steps over all envs (thesis Ch. 3: 6 M samples)
+    num_envs: int = 20
+    num_steps: int = 3000  # steps per env per iteration: whole ring-v0 episodes, as rllab
+    gamma: float = 0.999
+    gae_lambda: float = 1.0  # 1.0: plain returns-to-go (rllab's TRPO); 0.97 is the usual GAE
+    max_kl: float = 0.01  # the trust region: mean KL(old || new) per step
+    cg_iters: int = 10
+    cg_damping: float = 0.1  # added to the Fisher-vector product: (F + damping I) v
+    fisher_subsample: int = 5  # F from every n-th sample (OpenAI baselines: 5; rllab: 1)
+    backtrack_coeff: float = 0.8
+    backtrack_iters: int = 10
+    init_log_std: float = 0.0  # rllab's init_std 1
+    policy_hidden: tuple[int, ...] = (32, 32, 32)
+    activation: str = "tanh"
+    baseline: str = "linear"  # "linear" (rllab's feature baseline) or "value" (an MLP)
+    value_hidden: tuple[int, ...] = (64, 64)
+    value_lr: float = 1e-3
+    value_epochs: int = 5
+    value_minibatches: int = 8
+    normalize_obs: bool = False
+
+    def __post_init__(self):
+        if self.baseline not in BASELINES:
+            raise ValueError(f"baseline must be one of {BASELINES}, got {self.baseline!r}")
+        if self.baseline == "value" and self.steps_per_iteration % self.value_minibatches:
+            raise ValueError("num_envs * num_steps must be divisible by value_minibatches")
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_steps // self.steps_per_iteration)
+
+
+@struct.dataclass
+class TRPOState:
+    policy: dict
+    baseline: Any  # the baseline's state (linear weights, or value-net params and Adam moments)
+    obs_stats: RunningStats
+    env_state: object
+    obs: jnp.ndarray  # (num_envs, obs_dim)
+    episode_step: jnp.ndarray  # (num_envs,) int32: in-episode step index of ``obs``
+    key: jnp.ndarray
+    iteration: jnp.ndarray
+    hparams: dict
+
+
+def conjugate_gradient(fvp, b, iters: int, residual_tol: float = 1e-10):
+    """Solve A x = b for a symmetric positive-definite A given as ``fvp(v) = A v``.
+
+    b: (n,). Up to ``iters`` conjugate-gradient iterations from x = 0, stopping early once the
+    squared residual r.r <= ``residual_tol``. Returns x (n,)."""
+
+    def not_done(carry):
+        k, _, _, _, rr = carry
+        return (k < iters) & (rr > residual_tol)
+
+    def cg_step(carry):
+        k, x, r, p, rr = carry
+        ap = fvp(p)
+        alpha = rr / (p @ ap)
+        x = x + alpha * p
+        r = r - alpha * ap
+        rr_new = r @ r
+        return k + 1, x, r, r + (rr_new / rr) * p, rr_new
+
+    init = (jnp.zeros((), jnp.int32), jnp.zeros_like(b), b, b, b @ b)
+    return jax.lax.while_loop(not_done, cg_step, init)[1]
+
+
+def backtracking_line_search(objective, constraint, x0, full_step, max_constraint, coeff,
+                             iters: int):
+    """Try x0 + coeff^k full_step for k = 0, 1, ..., iters - 1 and accept the first whose
+    ``objective`` exceeds objective(x0) and whose ``constraint`` is <= ``max_constraint``
+    (NaNs fail both); if none does, return x0 exactly.
+
+    x0, full_step: (n,). Returns (x, info) with info: ``accepted`` (1.0 or 0.0), ``steps``
+    (candidates evaluated), ``improvement`` and ``constraint`` of the returned x (0 if rejected).
+    """
+    f0 = objective(x0)
+
+    def not_done(carry):
+        k, accepted, *_ = carry
+        return (k < iters) & ~accepted
+
+    def try_step(carry):
+        k = carry[0]
+        x = x0 + coeff**k * full_step
+        improvement, kl = objective(x) - f0, constraint(x)
+        accepted = (improvement > 0.0) & (kl <= max_constraint)
+        return k + 1, accepted, x, improvement, kl
+
+    zero = jnp.zeros((), x0.dtype)
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((), bool), x0, zero, zero)
+    steps, accepted, x, improvement, kl = jax.lax.while_loop(not_done, try_step, init)
+    info = {"accepted": accepted.astype(jnp.float32), "steps": steps.astype(jnp.float32),
+            "improvement": jnp.where(accepted, improvement, 0.0),
+            "constraint": jnp.where(accepted, kl, 0.0)}
+    return jnp.where(accepted, x, x0), info
+
+
+def natural_gradient_step(apply_fn, params, obs, raw_actions, advantages, max_kl, damping,
+                          cg_iters: int, backtrack_coeff, backtrack_iters: int,
+                          fisher_subsample: int = 1):
+    """One TRPO policy update of a diagonal Gaussian policy ``apply_fn(params, obs) ->
+    (mean, log_std)`` on a flat batch: obs (B, obs_dim), raw_actions (B, act_dim) the sampled
+    (unclipped) actions, advantages (B,) (already standardised).
+
+    Maximises the surrogate mean(pi_new(a|s) / pi_old(a|s) A) within mean KL(old || new) <=
+    ``max_kl``, both over the whole batch; the Fisher-vector products of the conjugate gradient
+    use every ``fisher_subsample``-th sample. Returns (new params, info:
+    ``surrogate_improvement``, ``kl``, ``line_search_accepted``, ``line_search_steps``)."""
+    flat_old, unravel = ravel_pytree(params)
+    mean_old, log_std_old = jax.lax.stop_gradient(apply_fn(params, obs))
+    log_prob_old = nets.gaussian_log_prob(mean_old, log_std_old, raw_actions)
+
+    def surrogate(flat):
+        mean, log_std = apply_fn(unravel(flat), obs)
+        ratio = jnp.exp(nets.gaussian_log_prob(mean, log_std, raw_actions) - log_prob_old)
+        return jnp.mean(ratio * advantages)
+
+    def mean_kl(flat, stride=1):
+        mean, log_std = apply_fn(unravel(flat), obs[::stride])
+        return jnp.mean(nets.gaussian_kl(mean_old[::stride], log_std_old[::stride], mean,
+                                         log_std))
+
+    # v -> (Hessian of the mean KL) v, linearised once for all the conjugate-gradient iterations
+    _, kl_hvp = jax.linearize(jax.grad(lambda flat: mean_kl(flat, fisher_subsample)), flat_old)
+
+    def fvp(v):
+        return kl_hvp(v) + damping * v
+
+    direction = conjugate_gradient(fvp, jax.grad(surrogate)(flat_old), cg_iters)
+    step_size = jnp.sqrt(2.0 * max_kl / jnp.maximum(direction @ fvp(direction), 1e-12))
+    flat_new, ls = backtracking_line_search(surrogate, mean_kl, flat_old, step_size * direction,
+                                            max_kl, backtrack_coeff, backtrack_iters)
+    info = {"surrogate_improvement": ls["improvement"], "kl": ls["constraint"],
+            "line_search_accepted": ls["accepted"], "line_search_steps": ls["steps"]}
+    return unravel(flat_new), info
+
+
+def episode_steps(start, dones):
+    """In-episode step index of each collected observation, from the done flags.
+
+    start (num_envs,) int32: index of the first observation; dones (T, num_envs) bool.
+    Returns (t (T, num_envs) int32, index of the observation after the last step (num_envs,))."""
+
+    def advance(t, done):
+        return jnp.where(done, 0, t + 1), t
+
+    end, t = jax.lax.scan(advance, start, dones)
+    return t, end
+
+
+def standardize(x):
+    return (x - jnp.mean(x)) / (jnp.std(x) + 1e-8)
+
+
+def explained_variance(pred, targets):
+    """1 - Var(targets - pred) / Var(targets): 1 is a perfect baseline, 0 a constant one."""
+    return 1.0 - jnp.var(targets - pred) / (jnp.var(targets) + 1e-8)
+
+
+def make_train(config: TRPOConfig, env, env_params) -> Trainer:
+    check_config_type(config, TRPOConfig)
+    venv = training_env(env, config.num_envs)
+    space = env.action_space(env_params)
+    low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+    act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
+    policy_net = nets.GaussianPolicy(config.policy_hidden, act_dim, config.activation)
+    if config.baseline == "linear":
+        baseline = linear_baseline()
+    else:
+        baseline = value_baseline(config.value_hidden, config.activation, config.value_epochs,
+                                  config.value_minibatches)
+
+    def norm(stats, obs):
+        return stats.normalize(obs) if config.normalize_obs else obs
+
+    def init_policy(key, init_log_std):
+        params = policy_net.init(key, jnp.zeros((obs_dim,)))
+        params["params"]["log_std"] = jnp.full((act_dim,), init_log_std)
+        return params
+
+    def init(key, hparams):
+        k_pi, k_b, k_env, key = jax.random.split(key, 4)
+        obs, env_state = venv.reset(k_env, env_params)
+        return TRPOState(init_policy(k_pi, hparams["init_log_std"]), baseline.init(k_b, obs_dim),
+                         RunningStats.create(obs_dim), env_state, obs,
+                         jnp.zeros((config.num_envs,), jnp.int32), key,
+                         jnp.zeros((), jnp.int32), hparams)
+
+    def iteration(state: TRPOState):
+        hp = state.hparams
+
+        def act(k, obs):
+            mean, log_std = policy_net.apply(state.policy, norm(state.obs_stats, obs))
+            raw = nets.sample_gaussian(k, mean, log_std)
+            return nets.scale_action(raw, low, high), {"raw": raw}
+
+        env_state, obs, key, tr = collect(venv, env_params, state.env_state, state.obs,
+                                          state.key, act, config.num_steps)
+        dones = tr.terminated | tr.truncated
+        t, episode_step = episode_steps(state.episode_step, dones)
+        obs_in, next_obs_in = norm(state.obs_stats, tr.obs), norm(state.obs_stats, tr.next_obs)
+        values = baseline.predict(state.baseline, obs_in, t)
+        adv, targets = gae(tr.reward, values,
+                           baseline.predict(state.baseline, next_obs_in, t + 1),
+                           tr.terminated.astype(jnp.float32), dones.astype(jnp.float32),
+                           hp["gamma"], hp["gae_lambda"])
+        policy, info = natural_gradient_step(
+            policy_net.apply, state.policy, obs_in.reshape(-1, obs_dim),
+            tr.extras["raw"].reshape(-1, act_dim), standardize(adv).reshape(-1), hp["max_kl"],
+            hp["cg_damping"], config.cg_iters, hp["backtrack_coeff"], config.backtrack_iters,
+            config.fisher_subsample)
+        key, k_baseline = jax.random.split(key)
+        baseline_state, baseline_loss = baseline.update(state.baseline, obs_in, t, targets,
+                                                        k_baseline, hp["value_lr"])
+        obs_stats = state.obs_stats.update(tr.obs) if config.normalize_obs else state.obs_stats
+        new_state = state.replace(policy=policy, baseline=baseline_state, obs_stats=obs_stats,
+                                  env_state=env_state, obs=obs, episode_step=episode_step,
+                                  key=key, iteration=state.iteration + 1)
+        metrics = dict(info)
+        metrics["baseline_loss"] = baseline_loss
+        metrics["explained_variance"] = explained_variance(values, targets)
+        metrics["entropy"] = jnp.mean(nets.gaussian_entropy(policy["params"]["log_std"]))
+        metrics["env_steps"] = (state.iteration + 1) * config.steps_per_iteration
+        metrics["mean_return"] = mean_episode_return(tr)
+        return new_state, metrics
+
+    def policy(state: TRPOState):
+        def act(obs):
+            mean, _ = policy_net.apply(state.policy, norm(state.obs_stats, obs))
+            return nets.scale_action(mean, low, high)
+
+        return act
+
+    return Trainer(init, iteration, policy, config.num_iterations, config.steps_per_iteration,
+                   hyperparameters(config))
