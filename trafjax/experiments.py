@@ -141,7 +141,7 @@ def coerce(key: str, value, typ):
         str: isinstance(value, str),
     }
     if origin is tuple:
-        if isinstance(value, list) and all(isinstance(v, int) for v in value):
+        if isinstance(value, list | tuple) and all(isinstance(v, int) for v in value):
             return tuple(value)
     elif typ in ok and ok[typ]:
         return typ(value)

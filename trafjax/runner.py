@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -69,9 +70,6 @@ def load_run(run_dir: str | Path) -> Run:
     raw = {"algorithm": exp["algorithm"], "env": exp["env"], "config": exp["config"],
            "env_options": exp["env_options"], "env_params": exp["env_params"],
            "seeds": exp["seeds"], "description": exp["description"]}
-    for k, v in raw["config"].items():
-        if isinstance(v, list):
-            raw["config"][k] = tuple(v)
     return build(from_dict(exp["name"], raw, []), saved["seed"])
 
 
@@ -235,10 +233,11 @@ def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None,
     own = ax is None
     if own:
         fig, ax = plt.subplots(figsize=(6, 3.8), dpi=120)
-    mean = np.nanmean(curves, 0)
+    with warnings.catch_warnings():  # iterations before the first finished episode are NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean, low, high = np.nanmean(curves, 0), np.nanmin(curves, 0), np.nanmax(curves, 0)
     line, = ax.plot(steps, mean, label=label or f"{len(seeds)} seeds, mean")
-    ax.fill_between(steps, np.nanmin(curves, 0), np.nanmax(curves, 0), alpha=0.25,
-                    color=line.get_color())
+    ax.fill_between(steps, low, high, alpha=0.25, color=line.get_color())
     ax.set_xlabel("env steps")
     ax.set_ylabel("episode return")
     ax.legend()

@@ -4,8 +4,9 @@
 integers in [220, 270] m at each reset; dt 0.1 s; a 750-step warm-up inside ``reset`` (the AV
 drives as a human, so the stop-and-go wave has formed when control starts); horizon 3000 steps.
 Observation per AV [v/15, (v_l - v)/15, ((x_l - x) mod L)/270]; action: AV acceleration in
-[-1, 1] m/s^2; reward 0.2 mean(v) - 4 mean|a_AV| (a_AV the applied AV accelerations); a
-collision terminates the episode with reward 0.
+[-1, 1] m/s^2; reward 0.2 mean(v) - 4 mean|a_AV| with a_AV the commanded AV accelerations (the
+clipped action, as in Flow: the applied acceleration would hide commands a stopped vehicle cannot
+follow); a collision terminates the episode with reward 0.
 """
 
 from __future__ import annotations
@@ -128,12 +129,15 @@ class RingEnv(Env):
         sim_params = self.sim_params(params, state.length)
         sim = self.scenario.sim
         traffic = state.traffic
-        av_accel = jnp.zeros(self.num_vehicles).at[self.av_slots].set(jnp.asarray(action))
+        command = jnp.clip(jnp.asarray(action), sim_params.av_accel_min, sim_params.av_accel_max)
+        av_accel = jnp.zeros(self.num_vehicles).at[self.av_slots].set(command)
         traffic = sim.step(sim_params, traffic, key, av_accel)
         state = state.replace(traffic=traffic, t=state.t + 1)
         crashed = jnp.any(traffic.collided)
+        if self.av_controller != "external":  # built-in controllers: what they applied
+            command = traffic.accel[self.av_slots]
         reward = (params.reward_speed * jnp.mean(traffic.speed)
-                  - params.reward_accel * jnp.mean(jnp.abs(traffic.accel[self.av_slots])))
+                  - params.reward_accel * jnp.mean(jnp.abs(command)))
         reward = jnp.where(crashed, 0.0, reward)
         truncated = (state.t >= self.horizon) & ~crashed
         info = {

@@ -198,9 +198,13 @@ def update_actor(actor_params, opt_state, tx, actor_fn: Callable, q_fn: Callable
     return params, opt_state, {"actor_loss": loss}
 
 
-def _select(flag, new, old):
-    """Leaf-wise ``new if flag else old`` for a scalar traced ``flag``."""
-    return jax.tree.map(lambda n, o: jnp.where(flag, n, o), new, old)
+LEARNER_FIELDS = ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt",
+                  "key")
+
+
+def _learner(state: TD3State) -> dict:
+    """The fields of ``state`` that gradient steps change."""
+    return {k: getattr(state, k) for k in LEARNER_FIELDS}
 
 
 def _copy(tree):
@@ -239,10 +243,6 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
                         RunningStats.create(obs_dim), env_state, obs, key,
                         jnp.zeros((), jnp.int32), _copy(hparams))
 
-    def started(state: TD3State):
-        """Updates are masked out until ``random_steps`` env steps and a batch are stored."""
-        return (state.env_steps >= config.random_steps) & (state.buffer.size >= config.batch_size)
-
     def critic_step(state: TD3State, _):
         """One critic update on a fresh batch; -> (state, (info, the batch's normalised obs))."""
         hp = state.hparams
@@ -258,8 +258,6 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
         critic, critic_opt, info = update_critic(state.critic, state.critic_opt,
                                                  optimizers(hp)[1], critic_fn, obs,
                                                  batch["action"], target, config.huber)
-        critic, critic_opt = _select(started(state), (critic, critic_opt),
-                                     (state.critic, state.critic_opt))
         return state.replace(critic=critic, critic_opt=critic_opt, key=key), (info, obs)
 
     def delay_group(state: TD3State, _):
@@ -271,11 +269,10 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
         actor, actor_opt, actor_info = update_actor(
             state.actor, state.actor_opt, optimizers(hp)[0], actor_net.apply,
             lambda o, a: critic_net.apply(q1, o, a), obs[-1])
-        new = {"actor": actor, "actor_opt": actor_opt,
-               "target_actor": polyak(state.target_actor, actor, hp["tau"]),
-               "target_critic": polyak(state.target_critic, state.critic, hp["tau"])}
-        new = _select(started(state), new, {k: getattr(state, k) for k in new})
-        return state.replace(**new), {**info, **actor_info}
+        state = state.replace(actor=actor, actor_opt=actor_opt,
+                              target_actor=polyak(state.target_actor, actor, hp["tau"]),
+                              target_critic=polyak(state.target_critic, state.critic, hp["tau"]))
+        return state, {**info, **actor_info}
 
     def unit(state: TD3State, _):
         """Collect ``unit_steps`` steps of every env, store them, then the gradient steps."""
@@ -300,14 +297,28 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
             buffer=replay.add_batch(state.buffer, items), obs_stats=obs_stats,
             env_state=env_state, obs=obs, key=key,
             env_steps=state.env_steps + config.unit_steps * config.num_envs)
-        state, info = jax.lax.scan(delay_group, state, None,
+
+        def learn(learner):
+            s, info = jax.lax.scan(delay_group, state.replace(**learner), None,
                                    length=config.unit_gradient_steps // delay)
-        return state, (tr, info)
+            return _learner(s), info
+
+        def wait(learner):
+            info = jax.eval_shape(learn, learner)[1]
+            return learner, jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), info)
+
+        # Learning starts once random_steps env steps and a batch are stored. Unvmapped the cond
+        # really branches (no gradient work before the start, no select over parameters after
+        # it); vmapped over seeds it becomes one select of the learner state per unit.
+        started = ((state.env_steps >= config.random_steps)
+                   & (state.buffer.size >= config.batch_size))
+        learner, info = jax.lax.cond(started, learn, wait, _learner(state))
+        return state.replace(**learner), (tr, info)
 
     def iteration(state: TD3State):
         state, (tr, info) = jax.lax.scan(unit, state, None,
                                          length=config.steps_per_iter // config.unit_steps)
-        metrics = {k: jnp.mean(v) for k, v in info.items()}
+        metrics = {k: jnp.nanmean(v) for k, v in info.items()}  # NaN: no update yet
         metrics["env_steps"] = state.env_steps
         metrics["mean_return"] = mean_episode_return(tr)
         return state, metrics

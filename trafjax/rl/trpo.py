@@ -12,7 +12,11 @@ step sqrt(2 max_kl / x^T F x) x, shrunk by ``backtrack_coeff`` until the mean KL
 Returns-to-go bootstrap from the baseline (the one fitted on the previous batch, as rllab predicts
 before it fits) wherever a collected segment stops: at the end of the batch, and at time-limit
 truncations (the time limit is treated as a cut of an unbounded task, as ``ppo.gae`` does; rllab
-instead ends paths there with no bootstrap). Terminations (collisions) do not bootstrap.
+instead ends paths there with no bootstrap). Terminations (collisions) do not bootstrap. The
+linear baseline's time features are fitted on the in-episode times of the batch, so let a batch
+hold whole episodes (``num_steps`` a multiple of the horizon, the default for ring-v0): with
+``num_steps`` 1000 of a 3000-step episode each fit extrapolates the cubic in t to the next
+batch's times (explained variance about -12 on ring-v0 after a reset).
 
 ``make_train(TRPOConfig(...), env, env_params)`` returns a ``Trainer``; float fields of the config
 are traced hyperparameters (``trainer.init(key, hparams)``).
@@ -41,6 +45,9 @@ BASELINES = ("linear", "value")
 
 @dataclasses.dataclass(frozen=True)
 class TRPOConfig:
+    """Static sizes and options, and the float hyperparameters (traced); KL in nats per sample,
+    steps in env steps."""
+
     total_steps: int = 6_000_000  # env steps over all envs (thesis Ch. 3: 6 M samples)
     num_envs: int = 20
     num_steps: int = 3000  # steps per env per iteration: whole ring-v0 episodes, as rllab
@@ -207,6 +214,14 @@ def explained_variance(pred, targets):
 
 
 def make_train(config: TRPOConfig, env, env_params) -> Trainer:
+    """The TRPO ``Trainer`` of ``env`` (a single, unbatched env with a Box action space).
+
+    Metrics per iteration: ``env_steps``, ``mean_return`` (of the episodes that ended, NaN if
+    none), ``surrogate_improvement`` (in standardised-advantage units), ``kl`` (mean KL of the
+    accepted step, 0 if rejected), ``line_search_accepted`` (0 or 1), ``line_search_steps``,
+    ``baseline_loss`` (mean squared error of the refitted baseline on the batch's targets, in
+    reward units squared), ``explained_variance`` (of the baseline used for the advantages) and
+    ``entropy`` (of the new policy, nats per action)."""
     check_config_type(config, TRPOConfig)
     venv = training_env(env, config.num_envs)
     space = env.action_space(env_params)
@@ -235,6 +250,16 @@ def make_train(config: TRPOConfig, env, env_params) -> Trainer:
                          jnp.zeros((config.num_envs,), jnp.int32), key,
                          jnp.zeros((), jnp.int32), hparams)
 
+    def advantages(state: TRPOState, tr, obs_in, t):
+        """Baseline values, GAE advantages and the baseline's targets, all (T, num_envs)."""
+        hp = state.hparams
+        values = baseline.predict(state.baseline, obs_in, t)
+        next_values = baseline.predict(state.baseline, norm(state.obs_stats, tr.next_obs), t + 1)
+        adv, targets = gae(tr.reward, values, next_values, tr.terminated.astype(jnp.float32),
+                           (tr.terminated | tr.truncated).astype(jnp.float32), hp["gamma"],
+                           hp["gae_lambda"])
+        return values, adv, targets
+
     def iteration(state: TRPOState):
         hp = state.hparams
 
@@ -245,14 +270,9 @@ def make_train(config: TRPOConfig, env, env_params) -> Trainer:
 
         env_state, obs, key, tr = collect(venv, env_params, state.env_state, state.obs,
                                           state.key, act, config.num_steps)
-        dones = tr.terminated | tr.truncated
-        t, episode_step = episode_steps(state.episode_step, dones)
-        obs_in, next_obs_in = norm(state.obs_stats, tr.obs), norm(state.obs_stats, tr.next_obs)
-        values = baseline.predict(state.baseline, obs_in, t)
-        adv, targets = gae(tr.reward, values,
-                           baseline.predict(state.baseline, next_obs_in, t + 1),
-                           tr.terminated.astype(jnp.float32), dones.astype(jnp.float32),
-                           hp["gamma"], hp["gae_lambda"])
+        t, episode_step = episode_steps(state.episode_step, tr.terminated | tr.truncated)
+        obs_in = norm(state.obs_stats, tr.obs)
+        values, adv, targets = advantages(state, tr, obs_in, t)
         policy, info = natural_gradient_step(
             policy_net.apply, state.policy, obs_in.reshape(-1, obs_dim),
             tr.extras["raw"].reshape(-1, act_dim), standardize(adv).reshape(-1), hp["max_kl"],

@@ -1,0 +1,140 @@
+"""Gradient-free learners (trafjax.rl.es, trafjax.rl.ars): estimator formulas with hand values,
+the fixed-length masked episode, observation statistics, short learning runs on PointMass, and one
+compilation for a vmap over seeds and hyperparameters."""
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from trafjax.rl import ars, es
+from trafjax.rl.normalize import RunningStats
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tasks import PointMass  # noqa: E402
+
+ENV = PointMass()
+ENV_PARAMS = ENV.default_params()
+
+
+def mean_return(act, episodes=64, seed=123):
+    """Mean return of ``act(obs) -> action`` on PointMass over fixed episode keys."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+
+    def episode(key):
+        return es.run_episode(ENV, ENV_PARAMS, act, key, ENV.horizon, jnp.zeros(2))[0]
+
+    return float(jnp.mean(jax.jit(jax.vmap(episode))(keys)))
+
+
+def cosine(a, b):
+    return float(jnp.dot(a, b) / (jnp.linalg.norm(a) * jnp.linalg.norm(b)))
+
+
+def test_centered_ranks_hand_values():
+    ranks = es.centered_ranks(jnp.array([3.0, -1.0, 10.0, 0.5]))
+    np.testing.assert_allclose(ranks, [1 / 6, -0.5, 0.5, -1 / 6], atol=1e-6)
+
+
+@pytest.mark.parametrize("rank", [False, True])
+def test_antithetic_gradient_points_to_optimum(rank):
+    """f(theta) = -||theta - t||^2 at theta = 0: the estimate aligns with grad f = 2 t."""
+    k_t, k_eps = jax.random.split(jax.random.PRNGKey(0))
+    target, theta, sigma, n = jax.random.normal(k_t, (10,)), jnp.zeros(10), 0.1, 400
+    noise = jax.random.normal(k_eps, (n, 10))
+    f = jax.vmap(lambda x: -jnp.sum((x - target) ** 2))
+    members = es.antithetic_members(theta, noise, sigma)
+    values = f(members[:-1])
+    if rank:
+        values = es.centered_ranks(values)
+    grad = es.antithetic_gradient(values[:n], values[n:], noise, sigma)
+    assert cosine(grad, target - theta) > 0.9
+    if not rank:  # the raw estimate is unbiased: grad f(0) = 2 t
+        np.testing.assert_allclose(jnp.linalg.norm(grad), 2 * jnp.linalg.norm(target), rtol=0.2)
+
+
+def test_ars_step_hand_values():
+    r_plus, r_minus = jnp.array([1.0, 5.0, 0.0]), jnp.array([0.0, 1.0, 4.0])
+    step = ars.ars_step(r_plus, r_minus, jnp.eye(3), b=2)  # top 2 by max: directions 1 and 2
+    sigma_r = np.std([5.0, 0.0, 1.0, 4.0])
+    np.testing.assert_allclose(step, [0.0, 4.0 / (2 * sigma_r), -4.0 / (2 * sigma_r)], rtol=1e-5)
+
+
+def test_episode_masks_steps_after_the_end():
+    """Past PointMass's truncation at 100 steps nothing more is counted."""
+    act = lambda obs: -obs[:1]  # noqa: E731
+    key, shift = jax.random.PRNGKey(3), jnp.zeros(2)
+    ret_100, m_100 = es.run_episode(ENV, ENV_PARAMS, act, key, 100, shift)
+    ret_150, m_150 = es.run_episode(ENV, ENV_PARAMS, act, key, 150, shift)
+    assert float(m_100.count) == float(m_150.count) == 100.0
+    np.testing.assert_allclose(ret_150, ret_100, rtol=1e-6)
+    np.testing.assert_allclose(m_150.sum_sq, m_100.sum_sq, rtol=1e-6)
+
+
+def test_obs_stats_from_moments_match_batch_update():
+    """Merging masked, shifted moments equals ``RunningStats.update`` on the kept rows."""
+    x = jax.random.normal(jax.random.PRNGKey(4), (50, 3)) * 2.0 + 5.0
+    keep = jnp.arange(50) % 3 != 0
+    stats = RunningStats.create(3).update(x[:7] + 1.0)
+    add = lambda row, w: es.Moments.zeros(3).add(row, stats.mean, w)  # noqa: E731
+    moments = jax.vmap(add)(x, keep.astype(jnp.float32)).total()
+    merged = es.update_obs_stats(stats, moments)
+    expected = stats.update(x[np.asarray(keep)])
+    for got, want in zip(jax.tree.leaves(merged), jax.tree.leaves(expected), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-4)
+
+
+def train(module, config, seed=0):
+    trainer = module.make_train(config, ENV, ENV_PARAMS)
+    key = jax.random.PRNGKey(seed)
+    start = trainer.init(key, trainer.default_hparams)
+    state, metrics = jax.jit(lambda k: trainer(k))(key)
+    return trainer, start, state, metrics
+
+
+def test_ars_learns_point_mass():
+    config = ars.ARSConfig(num_iterations=60, num_directions=16, top_b=8, episode_length=100,
+                           nu=0.03, lr=0.05)
+    trainer, start, state, metrics = train(ars, config)
+    before, after = mean_return(trainer.policy(start)), mean_return(trainer.policy(state))
+    assert before < -20.0  # M = 0: the zero action, about -26
+    assert after > -8.0, (before, after)
+    assert int(metrics["env_steps"][-1]) == 60 * 2 * 16 * 100
+    assert bool(jnp.all(jnp.isfinite(metrics["grad_norm"])))
+
+
+def test_es_learns_point_mass():
+    config = es.ESConfig(num_iterations=30, num_directions=16, episode_length=100, sigma=0.05,
+                         lr=0.02)
+    trainer, start, state, metrics = train(es, config)
+    before, after = mean_return(trainer.policy(start)), mean_return(trainer.policy(state))
+    assert after > -8.0 and after > before + 15.0, (before, after)
+    assert float(jnp.mean(metrics["mean_return"][-5:])) > float(metrics["mean_return"][0])
+
+
+@pytest.mark.parametrize("module, config", [
+    (ars, ars.ARSConfig(num_iterations=3, num_directions=4, top_b=2, episode_length=50)),
+    (es, es.ESConfig(num_iterations=3, num_directions=4, episode_length=50, hidden=(16,))),
+])
+def test_vmap_over_seeds_and_lr_compiles_once(module, config):
+    """Seeds and a traced hyperparameter (lr) under one vmap: one compilation, distinct runs."""
+    trainer = module.make_train(config, ENV, ENV_PARAMS)
+    traces = []
+
+    def train_batch(keys, hparams):
+        traces.append(1)  # runs once per trace, i.e. per compilation
+        return jax.vmap(trainer)(keys, hparams)
+
+    run = jax.jit(train_batch)
+    hparams = jax.tree.map(lambda x: jnp.stack([x, x]), trainer.default_hparams)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    state, metrics = run(keys, hparams)
+    assert metrics["policy_return"].shape == (2, config.num_iterations)
+    assert not np.allclose(state.params[0], state.params[1])
+    swept = {**hparams, "lr": jnp.array([0.01, 0.05])}
+    state_2, _ = run(jax.random.split(jax.random.PRNGKey(1), 2), swept)
+    assert len(traces) == 1
+    assert bool(jnp.all(jnp.isfinite(state_2.params)))

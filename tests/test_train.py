@@ -1,0 +1,107 @@
+"""Training runs: experiment loading and --set checking, the CLI's errors, checkpoints, resume."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from trafjax import experiments, runner, train
+from trafjax.checkpoint import Checkpointer
+
+TINY = """
+algorithm = "ppo"
+env = "ring-v0"
+seeds = 2
+[env_options]
+warmup_steps = 10
+horizon = 40
+[config]
+total_steps = 640
+num_envs = 2
+num_steps = 20
+num_epochs = 1
+num_minibatches = 2
+policy_hidden = [8]
+value_hidden = [8]
+"""
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    path = tmp_path / "tiny_ring.toml"
+    path.write_text(TINY)
+    return path
+
+
+def test_load_and_override(tiny):
+    exp = experiments.load(str(tiny), ["lr=1e-3", "num_envs=4", "seeds=3",
+                                       "env_params.reward_accel=2.0", "policy_hidden=[16, 16]"])
+    assert exp.config.lr == pytest.approx(1e-3) and exp.config.num_envs == 4
+    assert exp.seeds == 3 and exp.env_params == {"reward_accel": 2.0}
+    assert exp.config.policy_hidden == (16, 16)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("learning_rate=1e-3", "unknown key"), ("lr=fast", "expected float"),
+    ("num_envs=2.5", "expected int"), ("lr", "key=value"),
+])
+def test_bad_overrides_are_one_line_errors(tiny, override, message):
+    with pytest.raises(experiments.ExperimentError, match=message):
+        experiments.load(str(tiny), [override])
+
+
+def test_every_shipped_experiment_loads():
+    names = experiments.available()
+    assert {"ppo_ring", "trpo_ring", "td3_ring", "es_ring", "ars_ring"} <= set(names)
+    for name in names:
+        experiments.load(name)
+
+
+def test_cli_errors_exit_2_without_traceback(tiny, capsys):
+    assert train.main(["--exp", "no_such_experiment"]) == 2
+    err = capsys.readouterr().err
+    assert "available" in err and "ppo_ring" in err and "Traceback" not in err
+    assert train.main(["--exp", str(tiny), "--set", "nope=1"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert train.main(["--exp", str(tiny), "--set", "lr=abc"]) == 2
+    assert "expected float" in capsys.readouterr().err
+
+
+def test_cli_run_folder(tiny, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert train.main(["--exp", str(tiny), "--out", str(out), "--no-progress", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["env_steps"] == 640
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "timespace.png"):
+        assert (out / name).is_file(), name
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 16 * 2  # header + 16 iterations x 2 seeds
+    assert "env_steps" in rows[0] and "mean_return" in rows[0] and "wall_s" in rows[0]
+
+
+def test_checkpoint_round_trip(tmp_path):
+    tree = {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.PRNGKey(3),
+            "step": jnp.int32(7)}
+    ckpt = Checkpointer(tmp_path)
+    ckpt.save(1, tree)
+    ckpt.close()
+    restored = Checkpointer(tmp_path).restore(jax.tree.map(jnp.zeros_like, tree))
+    for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(restored), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_resume_ends_where_an_uninterrupted_run_ends(tiny, tmp_path):
+    exp = experiments.load(str(tiny))
+    _, full = runner.train(exp, tmp_path / "full", progress=False, checkpoint_every=5)
+    runner.train(exp, tmp_path / "cut", progress=False, checkpoint_every=5, stop_after_chunks=7)
+    run, resumed = runner.train(exp, tmp_path / "cut", progress=False, checkpoint_every=5,
+                                resume=True)
+    for a, b in zip(jax.tree.leaves(full.policy), jax.tree.leaves(resumed.policy), strict=True):
+        np.testing.assert_array_equal(a, b)
+    rows = (tmp_path / "cut" / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 16 * 2  # the rows after the checkpoint were rewritten, not doubled
+    restored = runner.restore_final_states(run, tmp_path / "cut")
+    np.testing.assert_array_equal(jax.tree.leaves(restored.policy)[0],
+                                  jax.tree.leaves(full.policy)[0])
