@@ -17,7 +17,14 @@ One iteration is ``steps_per_iter`` steps of the ``num_envs`` envs. They run in 
 ``train_freq * u`` steps with exploration noise, add them to the buffer, then ``gradient_steps * u``
 gradient steps, where ``u`` is the smallest number of phases whose gradient steps are a multiple of
 ``policy_delay``; the delay is then a static schedule (each group of ``policy_delay`` critic
-updates ends with one actor and target update), not a traced branch.
+updates ends with one actor and target update), not a traced branch. Until ``random_steps`` env
+steps are stored, actions are uniform over the box and no gradient steps run; from the unit that
+reaches it on, actions are the actor's plus Gaussian noise and every unit trains. Metrics per
+iteration: ``env_steps``, ``mean_return`` (episodes that ended in it, NaN if none), and the means
+of ``critic_loss``, ``q_mean`` and ``actor_loss`` over its updates (NaN before the first).
+
+The replay buffer is the only large part of ``TD3State`` and is held once: jit ``iteration`` (or a
+chunk of them) with ``donate_argnums`` so XLA updates it in place instead of copying it.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from trafjax.envs.base import any_across_replicas
 from trafjax.rl import networks as nets
 from trafjax.rl import replay
 from trafjax.rl.normalize import RunningStats
@@ -43,12 +51,15 @@ NUM_CRITICS = 2
 
 @dataclasses.dataclass(frozen=True)
 class TD3Config:
-    total_steps: int = 1_000_000  # env steps over all envs
+    """TD3 settings; defaults are those of TD3 as used for CHER (parameters.md), with one
+    gradient step per env step. Floats are traced hyperparameters; the rest is static."""
+
+    total_steps: int = 1_000_000  # env steps over all envs (rounded down to whole iterations)
     num_envs: int = 1
     steps_per_iter: int = 1_000  # steps of each env per iteration
     train_freq: int = 1  # steps of each env between gradient phases
     gradient_steps: int = 1  # gradient steps per phase (of num_envs * train_freq env steps)
-    random_steps: int = 10_000  # env steps (all envs) with uniform random actions; updates start
+    random_steps: int = 10_000  # env steps (all envs) of uniform random actions before updates
     buffer_size: int = 200_000
     batch_size: int = 128
     gamma: float = 0.99
@@ -213,6 +224,8 @@ def _copy(tree):
 
 
 def make_train(config: TD3Config, env, env_params) -> Trainer:
+    """TD3 on ``env`` (observations (obs_dim,), a bounded Box of actions (act_dim,)), stepped as
+    ``training_env(env, config.num_envs)``; -> a ``Trainer`` over ``TD3State``."""
     check_config_type(config, TD3Config)
     venv = training_env(env, config.num_envs)
     space = env.action_space(env_params)
@@ -307,12 +320,14 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
             info = jax.eval_shape(learn, learner)[1]
             return learner, jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), info)
 
-        # Learning starts once random_steps env steps and a batch are stored. Unvmapped the cond
-        # really branches (no gradient work before the start, no select over parameters after
-        # it); vmapped over seeds it becomes one select of the learner state per unit.
+        # Learning starts once random_steps env steps and a batch are stored. The predicate
+        # depends on the step count only, which replicas (seeds, grid points) vmapped over
+        # SYNC_AXIS share, so the cond stays a real branch there too: no gradient work before the
+        # start, no select over the learner state after it. (Vmapped without the axis name it
+        # becomes a select per unit: correct, a little slower.)
         started = ((state.env_steps >= config.random_steps)
                    & (state.buffer.size >= config.batch_size))
-        learner, info = jax.lax.cond(started, learn, wait, _learner(state))
+        learner, info = jax.lax.cond(any_across_replicas(started), learn, wait, _learner(state))
         return state.replace(**learner), (tr, info)
 
     def iteration(state: TD3State):

@@ -33,6 +33,7 @@ class SimParams:
     limit_decel: float = 1.5  # m/s^2, braking drivers plan for ahead of a lower speed limit
     av_accel_min: float = -1.0  # m/s^2
     av_accel_max: float = 1.0  # m/s^2
+    failsafe_gap: float = 2.0  # m, the gap the AV failsafe always keeps (IDM's s0)
     follower_stopper: models.FollowerStopperParams = struct.field(
         default_factory=models.FollowerStopperParams
     )
@@ -50,7 +51,8 @@ class Simulator:
       ``pi_saturation``. Controller accelerations are clipped to [av_accel_min, av_accel_max].
     - ``noise_form``: ``sqrt_dt`` adds sqrt(dt) N(0, noise) (Flow since mid-2020); ``unscaled``
       adds N(0, noise) (the earlier papers).
-    - ``av_failsafe``: apply Flow's safe-velocity failsafe to AVs not driving as humans.
+    - ``av_failsafe``: apply the safe-velocity failsafe (``models.safe_velocity``) to AVs not
+      driving as humans, on the gap beyond ``failsafe_gap``.
     - ``pi_history_steps``: length of the PI controller's speed memory (38 s / dt in Flow).
     """
 
@@ -106,8 +108,8 @@ class Simulator:
             v_cmd = models.pi_saturation_speed(params.pi, v_mean, pi.v_cmd, v_lead, gap, v)
             accel = models.speed_to_accel(v_cmd, v, dt, lo, hi)
             pi = pi.replace(history=history, count=pi.count + 1, v_cmd=v_cmd)
-        if self.av_failsafe:
-            accel = models.apply_failsafe(accel, v, v_lead, gap, dt)
+        if self.av_failsafe:  # keeps the gap above failsafe_gap (touching is not a margin)
+            accel = models.apply_failsafe(accel, v, v_lead, gap - params.failsafe_gap, dt)
         return accel, pi
 
     def step(self, params: SimParams, state: TrafficState, key, av_accel=None) -> TrafficState:
