@@ -21,10 +21,11 @@ from trafjax import experiments, runner
 from trafjax.envs.base import SYNC_AXIS
 
 ITERATIONS = {"ppo": 4, "trpo": 1, "td3": 2, "es": 1, "ars": 1}  # per timed chunk
+OVERRIDES = {"td3": ["random_steps=0"]}  # time TD3's learning phase, not its random warm-up
 
 
 def measure(algorithm: str, seeds: int) -> dict:
-    exp = experiments.load(f"{algorithm}_ring")
+    exp = experiments.load(f"{algorithm}_ring", OVERRIDES.get(algorithm, []))
     exp = dataclasses.replace(exp, seeds=seeds)
     run = runner.build(exp)
     trainer, k = run.trainer, ITERATIONS[algorithm]

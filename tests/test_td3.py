@@ -102,9 +102,11 @@ def evaluate(env, params, act, episodes=64):
 def test_td3_learns_point_mass():
     env = PointMass()
     params = env.default_params()
+    # Two gradient steps per env step: one per step learns too, but less reliably over seeds
+    # in this budget (an early runaway of the unbounded point mass can stall it).
     config = td3.TD3Config(total_steps=20_000, steps_per_iter=2_000, random_steps=2_000,
-                           buffer_size=20_000, gamma=0.95, actor_lr=1e-3, critic_lr=1e-3,
-                           actor_hidden=(64, 64), critic_hidden=(64, 64))
+                           gradient_steps=2, buffer_size=20_000, gamma=0.95, actor_lr=1e-3,
+                           critic_lr=1e-3, actor_hidden=(64, 64), critic_hidden=(64, 64))
     trainer = td3.make_train(config, env, params)
 
     @jax.jit
@@ -135,11 +137,11 @@ def test_vmap_over_seeds_and_hparams_compiles_once(tiny):
     _, _, config, trainer = tiny
     traces = []
 
-    def train(key, hparams):
+    def train(keys, hparams):
         traces.append(1)
-        return trainer(key, hparams)
+        return trainer.vmap_seeds(keys, hparams)
 
-    run = jax.jit(jax.vmap(train))
+    run = jax.jit(train)
     hparams = {k: jnp.stack([v, v]) for k, v in trainer.default_hparams.items()}
     hparams["critic_lr"] = jnp.array([3e-4, 1e-3])
     state, metrics = run(jax.random.split(jax.random.key(0), 2), hparams)

@@ -19,11 +19,11 @@ from flax import struct
 from trafjax.rl import networks as nets
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.rollout import collect, mean_episode_return, training_env
-from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
+from trafjax.rl.trainer import RolloutBudget, Trainer, check_config_type, hyperparameters
 
 
 @dataclasses.dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(RolloutBudget):
     total_steps: int = 3_000_000  # env steps over all envs
     num_envs: int = 32
     num_steps: int = 375  # steps per env per iteration
@@ -46,14 +46,6 @@ class PPOConfig:
     def __post_init__(self):
         if self.num_envs * self.num_steps % self.num_minibatches:
             raise ValueError("num_envs * num_steps must be divisible by num_minibatches")
-
-    @property
-    def steps_per_iteration(self) -> int:
-        return self.num_envs * self.num_steps
-
-    @property
-    def num_iterations(self) -> int:
-        return max(1, self.total_steps // self.steps_per_iteration)
 
 
 @struct.dataclass

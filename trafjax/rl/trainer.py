@@ -62,6 +62,19 @@ class Trainer:
         return jax.lax.scan(lambda s, _: self.iteration(s), state, None, length=num_iterations)
 
 
+class RolloutBudget:
+    """Mixin for on-policy configs with ``total_steps``, ``num_envs`` and ``num_steps`` (steps of
+    each env per iteration)."""
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_steps // self.steps_per_iteration)
+
+
 def check_config_type(config, cls):
     if not isinstance(config, cls):
         raise TypeError(f"expected a {cls.__name__}, got {type(config).__name__}")

@@ -38,13 +38,13 @@ from trafjax.rl.baseline import linear_baseline, value_baseline
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.ppo import gae
 from trafjax.rl.rollout import collect, mean_episode_return, training_env
-from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
+from trafjax.rl.trainer import RolloutBudget, Trainer, check_config_type, hyperparameters
 
 BASELINES = ("linear", "value")
 
 
 @dataclasses.dataclass(frozen=True)
-class TRPOConfig:
+class TRPOConfig(RolloutBudget):
     """Static sizes and options, and the float hyperparameters (traced); KL in nats per sample,
     steps in env steps."""
 
@@ -74,14 +74,6 @@ class TRPOConfig:
             raise ValueError(f"baseline must be one of {BASELINES}, got {self.baseline!r}")
         if self.baseline == "value" and self.steps_per_iteration % self.value_minibatches:
             raise ValueError("num_envs * num_steps must be divisible by value_minibatches")
-
-    @property
-    def steps_per_iteration(self) -> int:
-        return self.num_envs * self.num_steps
-
-    @property
-    def num_iterations(self) -> int:
-        return max(1, self.total_steps // self.steps_per_iteration)
 
 
 @struct.dataclass
