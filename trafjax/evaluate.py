@@ -13,6 +13,7 @@ as the thesis calibrated the hand-crafted controllers to one density.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -131,8 +132,11 @@ def evaluate_lengths(env: RingEnv, params: RingParams, lengths, seeds: int, key,
 
 
 def policy_timespace(env: RingEnv, params: RingParams, policy, path, length: int = 260,
-                     title: str = "", seed: int = 0):
-    """Time-space diagram of one episode at ring length ``length`` driven by ``policy``."""
+                     title: str = "", seed: int = 0, warmup_steps: int | None = None):
+    """Time-space diagram of one episode at ring length ``length`` driven by ``policy``
+    (after ``warmup_steps`` all-human steps, the env's own warm-up by default)."""
+    if warmup_steps is not None:
+        env = dataclasses.replace(env, warmup_steps=warmup_steps)
     fixed = params.replace(length_min=length, length_max=length)
     frames = jax.jit(lambda k: run_episode(env, fixed, k, policy))(jax.random.PRNGKey(seed))
     plot.time_space_diagram(np.asarray(frames.time), np.asarray(frames.position),
