@@ -79,6 +79,9 @@ def test_cli_run_folder(tiny, tmp_path, capsys):
     rows = (out / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 16 * 2  # header + 16 iterations x 2 seeds
     assert "env_steps" in rows[0] and "mean_return" in rows[0] and "wall_s" in rows[0]
+    # the periodic evaluation of each seed's deterministic policy, after every chunk
+    assert "eval_return" in rows[0]
+    assert all(np.isfinite(r) for r in summary["final_eval_return"])
 
 
 def test_checkpoint_round_trip(tmp_path):

@@ -1,5 +1,6 @@
 """The outer training loop shared by every algorithm: compiled chunks of iterations over vmapped
-seeds, with a progress bar, ``metrics.csv``, orbax checkpoints, resume, and plots at the end.
+seeds, a compiled evaluation of every seed's deterministic policy after each chunk, a progress
+bar, ``metrics.csv``, orbax checkpoints, resume, and plots at the end.
 
 The host sees the run only between chunks; inside a chunk everything (env steps, buffer writes,
 updates) is one XLA program. Chunking does not change the result: a run resumed from a checkpoint
@@ -17,6 +18,7 @@ import warnings
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -90,8 +92,36 @@ def chunk_length(num_iterations: int) -> int:
     return min(divisors, key=lambda d: abs(math.log(d / target)))
 
 
-def metric_rows(metrics: dict, first_iteration: int, wall_s: float) -> list[dict]:
-    """(seeds, chunk) arrays of metrics -> one row per iteration and seed."""
+def make_evaluator(run: Run):
+    """Compiled periodic evaluation: one episode of each seed's deterministic policy, vmapped
+    over seeds -> (seeds,) returns. None for envs without a fixed ``horizon``."""
+    env, params, horizon = run.env, run.env_params, getattr(run.env, "horizon", None)
+    if horizon is None:
+        return None
+
+    def episode(state, key):
+        act = run.trainer.policy(state)
+        k_reset, k_run = jax.random.split(key)
+        obs, env_state = env.reset(k_reset, params)
+
+        def body(carry, k):
+            obs, env_state, ret, alive = carry
+            obs, env_state, reward, terminated, truncated, _ = env.step(k, env_state, act(obs),
+                                                                        params)
+            ret = ret + jnp.where(alive, reward, 0.0)
+            return (obs, env_state, ret, alive & ~(terminated | truncated)), None
+
+        init = (obs, env_state, jnp.zeros(()), jnp.ones((), bool))
+        (_, _, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
+        return ret
+
+    return jax.jit(jax.vmap(episode, in_axes=(0, None)))
+
+
+def metric_rows(metrics: dict, first_iteration: int, wall_s: float,
+                eval_returns=None) -> list[dict]:
+    """(seeds, chunk) arrays of metrics -> one row per iteration and seed; ``eval_return`` (the
+    periodic evaluation at the chunk's end) on the chunk's last iteration, NaN elsewhere."""
     arrays = {k: np.asarray(v) for k, v in metrics.items()}
     seeds, length = next(iter(arrays.values())).shape[:2]
     rows = []
@@ -99,6 +129,8 @@ def metric_rows(metrics: dict, first_iteration: int, wall_s: float) -> list[dict
         for s in range(seeds):
             row = {"iteration": first_iteration + i + 1, "seed": s}
             row.update({k: float(v[s, i]) for k, v in arrays.items()})
+            if eval_returns is not None:
+                row["eval_return"] = float(eval_returns[s]) if i == length - 1 else float("nan")
             row["wall_s"] = wall_s
             rows.append(row)
     return rows
@@ -152,6 +184,7 @@ def train(experiment: Experiment, run_dir: str | Path, seed: int = 0, *, resume:
              "steps_per_iteration": trainer.steps_per_iteration}, indent=2))
     chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, length), axis_name=SYNC_AXIS),
                     donate_argnums=0)
+    evaluate = make_evaluator(run)
     total_steps = trainer.num_iterations * trainer.steps_per_iteration
     bar = tqdm(total=total_steps, initial=start_chunk * length * trainer.steps_per_iteration,
                unit="step", unit_scale=True, disable=not progress, desc=experiment.name)
@@ -164,8 +197,10 @@ def train(experiment: Experiment, run_dir: str | Path, seed: int = 0, *, resume:
             t_chunk = time.perf_counter()
             states, metrics = chunk(states)
             metrics = jax.device_get(metrics)
+            evals = None if evaluate is None else np.asarray(
+                evaluate(states, jax.random.PRNGKey(seed + 1_000_003 * (c + 1))))
             wall = wall_before + time.perf_counter() - t0
-            write_rows(run_dir / "metrics.csv", metric_rows(metrics, c * length, wall))
+            write_rows(run_dir / "metrics.csv", metric_rows(metrics, c * length, wall, evals))
             returns = np.asarray(metrics["mean_return"])
             if np.isfinite(returns).any():
                 last_return = float(np.nanmean(returns[:, -1])) if np.isfinite(
@@ -192,8 +227,11 @@ def summary(run_dir: str | Path) -> dict:
     seeds = sorted({int(r["seed"]) for r in rows})
     returns = [nan_forward_fill([float(r[column]) for r in rows if int(r["seed"]) == s])[-1]
                for s in seeds]
-    return {"iterations": last, "env_steps": float(final[0]["env_steps"]),
-            "wall_s": float(final[0]["wall_s"]), "final_mean_return": returns}
+    out = {"iterations": last, "env_steps": float(final[0]["env_steps"]),
+           "wall_s": float(final[0]["wall_s"]), "final_mean_return": returns}
+    if "eval_return" in rows[0]:
+        out["final_eval_return"] = [float(r["eval_return"]) for r in final]
+    return out
 
 
 def final_policy(run: Run, states, seed_index: int = 0):
