@@ -5,10 +5,13 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from trafjax.envs.base import Env
+from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
 from trafjax.envs.ring import RingEnv
 
 REGISTRY: dict[str, Callable[..., Env]] = {
     "ring-v0": RingEnv,
+    "ring-hrl-v0": RingHRLEnv,
+    "highway-hrl-v0": HighwayHRLEnv,
 }
 """Environment name -> constructor taking the env's static options as keywords."""
 

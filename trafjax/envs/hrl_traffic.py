@@ -1,0 +1,374 @@
+"""Goal-conditioned traffic tasks of the HRL chapter (thesis Ch. 4.9; h-baselines' ``ring`` and
+``highway``): ``ring-hrl-v0`` and ``highway-hrl-v0``.
+
+Both follow the functional API of ``ring-v0`` and add what a manager/worker hierarchy needs:
+
+- ``goal_indices``: static tuple of the observation indices a goal covers. The goal is the AV's
+  desired speed, so these are the ``v_ego`` entries of the newest frame.
+- ``goal_space(params) -> Box``: the range of an (absolute) goal, in m/s.
+
+Observations are raw SI units (speeds m/s, gaps m, no normalisation), a stack of the 5 most
+recent frames flattened oldest first (newest frame last); at reset every frame equals the first
+observation. The frame history is part of the env state (``frames``), so no ``FrameStack`` wrapper
+is needed (do not add one). Actions are in [-1, 1] and are scaled inside ``step`` by the AV
+acceleration bound (``SimParams.av_accel_max`` for a >= 0, ``-av_accel_min`` for a < 0; 0.5 m/s^2
+by default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from trafjax.envs.base import Box, Env
+from trafjax.sim import metrics
+from trafjax.sim.scenarios import Scenario, open_road, ring
+from trafjax.sim.state import AV, HUMAN, TrafficState
+from trafjax.sim.step import SimParams
+
+NUM_FRAMES = 5
+RING_FEATURES = 5  # v_ego, v_lead, gap_lead, v_follow, gap_follow
+HIGHWAY_FEATURES = 3  # v_ego, v_lead, gap_lead
+
+RewardForm = Literal["n_mean_sq", "mean_sq"]
+
+
+def _scale_action(action, sim: SimParams):
+    """Map an action in [-1, 1] (clipped) to an acceleration in [av_accel_min, av_accel_max]."""
+    a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+    return jnp.where(a >= 0.0, a * sim.av_accel_max, -a * sim.av_accel_min)
+
+
+def _push_frame(frames, obs):
+    """(F, D) frames, newest last -> drop the oldest, append ``obs`` (D,)."""
+    return jnp.concatenate([frames[1:], obs[None]], axis=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# ring-hrl-v0
+# ---------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class RingHRLParams:
+    """Traced constants of the HRL ring."""
+
+    sim: SimParams
+    length_min: int = 220  # m, inclusive
+    length_max: int = 270  # m, inclusive
+    reward_scale: float = 0.1  # reward = reward_scale * n * mean(v)^2 (or without n)
+    goal_min: float = 0.0  # m/s, desired AV speed (absolute)
+    goal_max: float = 10.0  # m/s
+
+
+@struct.dataclass
+class RingHRLState:
+    traffic: TrafficState
+    length: jnp.ndarray  # () m, circumference drawn at reset
+    t: jnp.ndarray  # () int32, control steps since the warm-up
+    frames: jnp.ndarray  # (5, 5 * num_av) observation history, newest last
+
+
+@dataclasses.dataclass(frozen=True)
+class RingHRLEnv(Env):
+    """``ring-hrl-v0``: the Ch. 4.9 ring for hierarchical RL.
+
+    22 vehicles (21 IDM humans a 1.3, b 2.0, noise 0.2 with sqrt(dt) scaling, 1 AV) on a ring whose
+    length is drawn from the integers in [220, 270] m at each reset; dt 0.2 s. ``reset`` runs
+    ``warmup_steps`` steps with the AV driving as a human (default 500 as in h-baselines; Ch. 4
+    states 1500), then control starts; horizon 1500 control steps.
+
+    Observation (25,) = 5 frames (oldest first) of, per AV, [v_ego (m/s), v_lead (m/s),
+    gap_lead (m), v_follow (m/s), gap_follow (m)]; the follower of AV slot i is slot i - 1
+    (cyclic) and its gap is that slot's bumper-to-bumper ``gap``. Action (num_av,) in [-1, 1],
+    scaled by the 0.5 m/s^2 acceleration bound. Reward: ``n_mean_sq`` (Ch. 4.9)
+    0.1 n mean(v)^2 = 0.1/n (sum v)^2 with n = 22; ``mean_sq`` (h-baselines) 0.1 mean(v)^2; a
+    collision gives reward 0 and terminates. Goal: desired AV speed in [0, 10] m/s.
+    """
+
+    num_vehicles: int = 22
+    num_av: int = 1
+    warmup_steps: int = 500  # h-baselines; thesis Ch. 4 says 1500
+    horizon: int = 1500
+    dt: float = 0.2
+    reward_form: RewardForm = "n_mean_sq"
+    noise_form: str = "sqrt_dt"
+    name: str = "ring-hrl-v0"
+
+    def __post_init__(self):
+        if not 1 <= self.num_av <= self.num_vehicles:
+            raise ValueError(f"num_av must be in [1, {self.num_vehicles}], got {self.num_av}")
+        if self.reward_form not in ("n_mean_sq", "mean_sq"):
+            raise ValueError(f"unknown reward_form {self.reward_form!r}; use n_mean_sq or mean_sq")
+
+    def _build(self):
+        return ring(
+            self.num_vehicles,
+            self.num_av,
+            dt=self.dt,
+            noise=0.2,
+            human={"a": 1.3, "b": 2.0},
+            av_controller="external",
+            noise_form=self.noise_form,
+            pi_history_steps=1,
+        )
+
+    @property
+    def scenario(self) -> Scenario:
+        return self._build()[0]
+
+    @property
+    def av_slots(self) -> np.ndarray:
+        return np.flatnonzero(self.scenario.av_mask())
+
+    @property
+    def frame_size(self) -> int:
+        return RING_FEATURES * self.num_av
+
+    @property
+    def goal_indices(self) -> tuple[int, ...]:
+        """Indices of each AV's v_ego in the newest (last) frame of the observation."""
+        base = (NUM_FRAMES - 1) * self.frame_size
+        return tuple(base + RING_FEATURES * k for k in range(self.num_av))
+
+    def default_params(self) -> RingHRLParams:
+        sim = self._build()[1].replace(av_accel_min=-0.5, av_accel_max=0.5)
+        return RingHRLParams(sim=sim)
+
+    def observation_space(self, params) -> Box:
+        return Box(0.0, np.inf, (NUM_FRAMES * self.frame_size,))
+
+    def action_space(self, params) -> Box:
+        return Box(np.float32(-1.0), np.float32(1.0), (self.num_av,))
+
+    def goal_space(self, params) -> Box:
+        """Desired speed (m/s) of each AV, shape (num_av,)."""
+        return Box(np.float32(params.goal_min), np.float32(params.goal_max), (self.num_av,))
+
+    def sim_params(self, params: RingHRLParams, length) -> SimParams:
+        return params.sim.replace(road=params.sim.road.replace(length=length))
+
+    def frame(self, state_traffic: TrafficState) -> jnp.ndarray:
+        """One frame (5 num_av,): per AV [v_ego, v_lead, gap_lead, v_follow, gap_follow]."""
+        s, idx = state_traffic, self.av_slots
+        fol = (idx - 1) % self.num_vehicles
+        f = jnp.stack([s.speed[idx], s.leader_speed[idx], s.gap[idx], s.speed[fol], s.gap[fol]],
+                      axis=-1)
+        return f.reshape(-1).astype(jnp.float32)
+
+    def reward(self, params: RingHRLParams, speed) -> jnp.ndarray:
+        """0.1 n mean(v)^2 (``n_mean_sq``) or 0.1 mean(v)^2 (``mean_sq``); speed (n,) m/s."""
+        r = params.reward_scale * jnp.mean(speed) ** 2
+        return r * speed.shape[-1] if self.reward_form == "n_mean_sq" else r
+
+    def reset(self, key, params: RingHRLParams):
+        key_len, key_warm = jax.random.split(key)
+        length = jax.random.randint(
+            key_len, (), params.length_min, params.length_max + 1
+        ).astype(jnp.float32)
+        sim_params = self.sim_params(params, length)
+        scenario = self.scenario
+        warmup = scenario.sim.replace(av_controller="human")
+
+        def warm(traffic, k):
+            return warmup.step(sim_params, traffic, k), None
+
+        traffic = scenario.init(sim_params)
+        traffic, _ = jax.lax.scan(warm, traffic, jax.random.split(key_warm, self.warmup_steps))
+        traffic = traffic.replace(time=jnp.zeros_like(traffic.time))
+        obs = self.frame(traffic)
+        frames = jnp.repeat(obs[None], NUM_FRAMES, axis=0)
+        state = RingHRLState(traffic=traffic, length=length, t=jnp.zeros((), jnp.int32),
+                             frames=frames)
+        return frames.reshape(-1), state
+
+    def step(self, key, state: RingHRLState, action, params: RingHRLParams):
+        sim_params = self.sim_params(params, state.length)
+        command = _scale_action(jnp.reshape(action, (self.num_av,)), sim_params)
+        av_accel = jnp.zeros(self.num_vehicles).at[self.av_slots].set(command)
+        traffic = self.scenario.sim.step(sim_params, state.traffic, key, av_accel)
+        frames = _push_frame(state.frames, self.frame(traffic))
+        state = state.replace(traffic=traffic, t=state.t + 1, frames=frames)
+        crashed = jnp.any(traffic.collided)
+        reward = jnp.where(crashed, 0.0, self.reward(params, traffic.speed))
+        truncated = (state.t >= self.horizon) & ~crashed
+        info = {
+            "mean_speed": metrics.mean_speed(traffic.speed, traffic.active),
+            "ring_length": state.length,
+            "collisions": traffic.num_collisions,
+        }
+        return frames.reshape(-1), state, reward, crashed, truncated, info
+
+
+# ---------------------------------------------------------------------------------------------
+# highway-hrl-v0
+# ---------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class HighwayHRLParams:
+    """Traced constants of the HRL highway."""
+
+    sim: SimParams
+    control_min: float = 500.0  # m, start of the reward (control) range
+    control_max: float = 2300.0  # m, end of the reward range
+    goal_min: float = 0.0  # m/s, desired AV speed
+    goal_max: float = 20.0  # m/s
+
+
+@struct.dataclass
+class HighwayHRLState:
+    traffic: TrafficState
+    t: jnp.ndarray  # () int32, control steps since the warm-up
+    frames: jnp.ndarray  # (5, 3 num_controlled) observation history, newest last
+
+
+@dataclasses.dataclass(frozen=True)
+class HighwayHRLEnv(Env):
+    """``highway-hrl-v0``: the Ch. 4.9 single-lane highway for hierarchical RL.
+
+    Open road of 2500 m at 30 m/s plus a 300 m downstream segment at 6 m/s (2800 m), fed
+    2215 veh/h entering at 24.1 m/s, 1 in 22 inflow vehicles an AV (deterministic); humans IDM
+    a 1.3, b 2.0, noise 0.3 (sqrt(dt) scaling); dt 0.4 s; ``num_slots`` vehicle slots. The road
+    starts empty and ``reset`` runs ``warmup_steps`` steps with every AV driving as a human.
+
+    A centralised policy controls ``num_controlled`` = 5 AV slots: the 5 most downstream active
+    AVs (``jax.lax.top_k`` over positions masked by kind == AV & active), ordered downstream
+    first. Observation (75,) = 5 frames (oldest first) of, per controlled AV, [v_ego (m/s),
+    v_lead (m/s), gap_lead (m)], zero where fewer than 5 AVs are present; a vehicle with nothing
+    ahead sees ``v_lead = v_ego`` and gap ``FREE_GAP`` (1e4 m). Action (5,) in [-1, 1] scaled by
+    the 0.5 m/s^2 bound, entries for padding ignored. AVs beyond the 5 controlled ones drive as
+    humans (IDM with noise). Reward: mean speed (m/s) of the active vehicles whose position lies in
+    [control_min, control_max] = [500, 2300] m, 0 when there are none; a collision gives reward 0
+    and terminates. Goal: desired speeds of the 5 AV slots in [0, 20] m/s.
+    """
+
+    num_slots: int = 200
+    num_controlled: int = 5
+    warmup_steps: int = 500  # 200 s: the first vehicles (24 m/s) are past the control range
+    horizon: int = 1500
+    dt: float = 0.4
+    noise_form: str = "sqrt_dt"
+    name: str = "highway-hrl-v0"
+
+    def __post_init__(self):
+        if not 1 <= self.num_controlled <= self.num_slots:
+            raise ValueError(f"num_controlled must be in [1, {self.num_slots}]")
+
+    def _build(self):
+        return open_road(
+            self.num_slots,
+            2800.0,
+            limits=((0.0, 30.0), (2500.0, 6.0)),
+            inflow_rate=2215.0,
+            inflow_speed=24.1,
+            av_fraction=1.0 / 22.0,
+            dt=self.dt,
+            noise=0.3,
+            human={"a": 1.3, "b": 2.0},
+            av_controller="external",
+            noise_form=self.noise_form,
+            pi_history_steps=1,
+        )
+
+    @property
+    def scenario(self) -> Scenario:
+        return self._build()[0]
+
+    @property
+    def frame_size(self) -> int:
+        return HIGHWAY_FEATURES * self.num_controlled
+
+    @property
+    def goal_indices(self) -> tuple[int, ...]:
+        """Indices of each controlled AV's v_ego in the newest (last) frame."""
+        base = (NUM_FRAMES - 1) * self.frame_size
+        return tuple(base + HIGHWAY_FEATURES * k for k in range(self.num_controlled))
+
+    def default_params(self) -> HighwayHRLParams:
+        sim = self._build()[1].replace(av_accel_min=-0.5, av_accel_max=0.5)
+        return HighwayHRLParams(sim=sim)
+
+    def observation_space(self, params) -> Box:
+        return Box(0.0, np.inf, (NUM_FRAMES * self.frame_size,))
+
+    def action_space(self, params) -> Box:
+        return Box(np.float32(-1.0), np.float32(1.0), (self.num_controlled,))
+
+    def goal_space(self, params) -> Box:
+        """Desired speed (m/s) of each controlled AV slot, shape (num_controlled,)."""
+        return Box(np.float32(params.goal_min), np.float32(params.goal_max),
+                   (self.num_controlled,))
+
+    def controlled(self, traffic: TrafficState):
+        """(slots (K,) int32, valid (K,) bool) of the K most downstream active AVs, downstream
+        first; invalid entries (fewer than K AVs) point at arbitrary non-AV slots."""
+        is_av = (traffic.kind == AV) & traffic.active
+        score = jnp.where(is_av, traffic.position, -jnp.inf)
+        values, slots = jax.lax.top_k(score, self.num_controlled)
+        return slots.astype(jnp.int32), jnp.isfinite(values)
+
+    def frame(self, traffic: TrafficState) -> jnp.ndarray:
+        """One frame (3 K,): per controlled AV [v_ego, v_lead, gap_lead], zeros for padding."""
+        slots, valid = self.controlled(traffic)
+        f = jnp.stack([traffic.speed[slots], traffic.leader_speed[slots], traffic.gap[slots]],
+                      axis=-1)
+        return jnp.where(valid[:, None], f, 0.0).reshape(-1).astype(jnp.float32)
+
+    def reward(self, params: HighwayHRLParams, traffic: TrafficState) -> jnp.ndarray:
+        """Mean speed (m/s) of active vehicles with control_min <= x <= control_max; 0 if none."""
+        x = traffic.position
+        inside = traffic.active & (x >= params.control_min) & (x <= params.control_max)
+        count = jnp.sum(inside)
+        total = jnp.sum(jnp.where(inside, traffic.speed, 0.0))
+        return jnp.where(count > 0, total / jnp.maximum(count, 1), 0.0)
+
+    def reset(self, key, params: HighwayHRLParams):
+        scenario = self.scenario
+        warmup = scenario.sim.replace(av_controller="human")
+
+        def warm(traffic, k):
+            return warmup.step(params.sim, traffic, k), None
+
+        traffic = scenario.init(params.sim)
+        traffic, _ = jax.lax.scan(warm, traffic, jax.random.split(key, self.warmup_steps))
+        traffic = traffic.replace(time=jnp.zeros_like(traffic.time))
+        obs = self.frame(traffic)
+        frames = jnp.repeat(obs[None], NUM_FRAMES, axis=0)
+        state = HighwayHRLState(traffic=traffic, t=jnp.zeros((), jnp.int32), frames=frames)
+        return frames.reshape(-1), state
+
+    def step(self, key, state: HighwayHRLState, action, params: HighwayHRLParams):
+        before = state.traffic
+        n = self.num_slots
+        slots, valid = self.controlled(before)
+        command = _scale_action(jnp.reshape(action, (self.num_controlled,)), params.sim)
+        # Only the controlled AVs are AVs for this step; the others drive as humans.
+        is_ctrl = jnp.zeros(n, bool).at[slots].set(valid)
+        av_accel = jnp.zeros(n).at[slots].set(jnp.where(valid, command, 0.0))
+        masked = before.replace(kind=jnp.where(is_ctrl, AV, HUMAN).astype(before.kind.dtype))
+        after = self.scenario.sim.step(params.sim, masked, key, av_accel)
+        # Restore the AV kind of vehicles that stayed (not of a slot refilled by the inflow).
+        inserted = (after.num_inserted > before.num_inserted) & (
+            jnp.arange(n) == before.insert_slot)
+        keep = before.active & after.active & ~inserted & (before.kind == AV)
+        traffic = after.replace(kind=jnp.where(keep, AV, after.kind).astype(before.kind.dtype))
+        frames = _push_frame(state.frames, self.frame(traffic))
+        state = state.replace(traffic=traffic, t=state.t + 1, frames=frames)
+        crashed = jnp.any(traffic.collided)
+        reward = jnp.where(crashed, 0.0, self.reward(params, traffic))
+        truncated = (state.t >= self.horizon) & ~crashed
+        info = {
+            "mean_speed": metrics.mean_speed(traffic.speed, traffic.active),
+            "num_vehicles": jnp.sum(traffic.active, dtype=jnp.int32),
+            "num_av": jnp.sum(traffic.active & (traffic.kind == AV), dtype=jnp.int32),
+            "num_inserted": traffic.num_inserted,
+            "num_exited": traffic.num_exited,
+            "collisions": traffic.num_collisions,
+        }
+        return frames.reshape(-1), state, reward, crashed, truncated, info
