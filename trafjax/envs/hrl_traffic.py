@@ -26,6 +26,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.envs.base import Box, Env
+from trafjax.envs.ring import draw_ring_length
 from trafjax.sim import metrics
 from trafjax.sim.scenarios import Scenario, open_road, ring
 from trafjax.sim.state import AV, HUMAN, TrafficState
@@ -168,19 +169,9 @@ class RingHRLEnv(Env):
 
     def reset(self, key, params: RingHRLParams):
         key_len, key_warm = jax.random.split(key)
-        length = jax.random.randint(
-            key_len, (), params.length_min, params.length_max + 1
-        ).astype(jnp.float32)
+        length = draw_ring_length(key_len, params)
         sim_params = self.sim_params(params, length)
-        scenario = self.scenario
-        warmup = scenario.sim.replace(av_controller="human")
-
-        def warm(traffic, k):
-            return warmup.step(sim_params, traffic, k), None
-
-        traffic = scenario.init(sim_params)
-        traffic, _ = jax.lax.scan(warm, traffic, jax.random.split(key_warm, self.warmup_steps))
-        traffic = traffic.replace(time=jnp.zeros_like(traffic.time))
+        traffic = self.scenario.warm_start(sim_params, key_warm, self.warmup_steps)
         obs = self.frame(traffic)
         frames = jnp.repeat(obs[None], NUM_FRAMES, axis=0)
         state = RingHRLState(traffic=traffic, length=length, t=jnp.zeros((), jnp.int32),
@@ -329,15 +320,7 @@ class HighwayHRLEnv(Env):
         return jnp.where(count > 0, total / jnp.maximum(count, 1), 0.0)
 
     def reset(self, key, params: HighwayHRLParams):
-        scenario = self.scenario
-        warmup = scenario.sim.replace(av_controller="human")
-
-        def warm(traffic, k):
-            return warmup.step(params.sim, traffic, k), None
-
-        traffic = scenario.init(params.sim)
-        traffic, _ = jax.lax.scan(warm, traffic, jax.random.split(key, self.warmup_steps))
-        traffic = traffic.replace(time=jnp.zeros_like(traffic.time))
+        traffic = self.scenario.warm_start(params.sim, key, self.warmup_steps)
         obs = self.frame(traffic)
         frames = jnp.repeat(obs[None], NUM_FRAMES, axis=0)
         state = HighwayHRLState(traffic=traffic, t=jnp.zeros((), jnp.int32), frames=frames)

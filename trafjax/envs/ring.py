@@ -45,6 +45,12 @@ class RingState:
     t: jnp.ndarray  # () int, control steps since the warm-up
 
 
+def draw_ring_length(key, params) -> jnp.ndarray:
+    """A ring circumference (m, float) drawn from the integers in [length_min, length_max]."""
+    return jax.random.randint(key, (), params.length_min, params.length_max + 1).astype(
+        jnp.float32)
+
+
 @dataclasses.dataclass(frozen=True)
 class RingEnv(Env):
     """Static shape of the ring task. ``av_controller`` other than ``external`` makes the AV run
@@ -101,19 +107,9 @@ class RingEnv(Env):
 
     def reset(self, key, params: RingParams):
         key_len, key_warm = jax.random.split(key)
-        length = jax.random.randint(
-            key_len, (), params.length_min, params.length_max + 1
-        ).astype(jnp.float32)
+        length = draw_ring_length(key_len, params)
         sim_params = self.sim_params(params, length)
-        scenario = self.scenario
-        warmup = scenario.sim.replace(av_controller="human")
-
-        def warm(traffic, k):
-            return warmup.step(sim_params, traffic, k), None
-
-        traffic = scenario.init(sim_params)
-        traffic, _ = jax.lax.scan(warm, traffic, jax.random.split(key_warm, self.warmup_steps))
-        traffic = traffic.replace(time=jnp.zeros_like(traffic.time))
+        traffic = self.scenario.warm_start(sim_params, key_warm, self.warmup_steps)
         state = RingState(traffic=traffic, length=length, t=jnp.zeros((), jnp.int32))
         return self.observe(params, state), state
 

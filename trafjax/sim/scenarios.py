@@ -108,6 +108,19 @@ class Scenario:
         return update_leaders(self.sim.network, road, state)
 
 
+    def warm_start(self, params: SimParams, key, steps: int) -> TrafficState:
+        """``init`` then ``steps`` steps with every AV driving as a human (one compiled scan),
+        with the clock reset to 0: the start of an episode whose traffic has settled (or whose
+        waves have formed)."""
+        warmup = self.sim.replace(av_controller="human")
+
+        def body(traffic, k):
+            return warmup.step(params, traffic, k), None
+
+        traffic, _ = jax.lax.scan(body, self.init(params), jax.random.split(key, steps))
+        return traffic.replace(time=jnp.zeros_like(traffic.time))
+
+
 def equilibrium_gap(accel_fn, params, v, dt=0.1, iters: int = 60, max_gap: float = 1e3):
     """Gap (m) at which a vehicle following a leader at the same speed ``v`` does not accelerate."""
 
