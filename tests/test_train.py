@@ -76,6 +76,9 @@ def test_cli_run_folder(tiny, tmp_path, capsys):
     assert summary["env_steps"] == 640
     for name in ("config.json", "metrics.csv", "learning_curve.png", "timespace.png"):
         assert (out / name).is_file(), name
+    # a second fresh run into the same folder is refused (it would mix two runs' checkpoints)
+    assert train.main(["--exp", str(tiny), "--out", str(out), "--no-progress"]) == 2
+    assert "--resume" in capsys.readouterr().err
     rows = (out / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 16 * 2  # header + 16 iterations x 2 seeds
     assert "env_steps" in rows[0] and "mean_return" in rows[0] and "wall_s" in rows[0]

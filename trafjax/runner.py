@@ -170,6 +170,10 @@ def train(experiment: Experiment, run_dir: str | Path, seed: int = 0, *, resume:
     num_chunks = trainer.num_iterations // length
     states = run.init_states()
     ckpt = Checkpointer(run_dir)
+    if not resume and ckpt.latest_step() is not None:
+        ckpt.close()
+        raise FileExistsError(f"{run_dir} already holds a run; continue it with --resume "
+                              "or choose another --out")
     start_chunk, wall_before = 0, 0.0
     if resume and ckpt.latest_step() is not None:
         saved = ckpt.restore({"states": states, "chunk": 0, "wall_s": 0.0})

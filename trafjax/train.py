@@ -68,8 +68,12 @@ def main(argv=None) -> int:
     except (experiments.ExperimentError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    run, states = runner.train(exp, out, seed, resume=args.resume is not None,
-                               progress=not args.no_progress)
+    try:
+        run, states = runner.train(exp, out, seed, resume=args.resume is not None,
+                                   progress=not args.no_progress)
+    except FileExistsError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     plot_results(run, states, out)
     result = {"run_dir": str(out), **runner.summary(out)}
     (out / "summary.json").write_text(json.dumps(result, indent=2))
