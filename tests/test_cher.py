@@ -83,3 +83,18 @@ def test_relative_worker_goal_adds_the_state_once():
     # g_t = s_0 + g - s_t = [1 + 0.5 - 1.5, 2 + 0.5 - 1] = [0, 1.5]
     np.testing.assert_allclose(cher.worker_goal(meta, g, obs, IDX, True), [[0.0, 1.5]])
     np.testing.assert_allclose(cher.worker_goal(meta, g, obs, IDX, False), g)
+
+
+@pytest.mark.parametrize("value, grows", [(-10.0, True), (5.0, False)])
+def test_dynamic_lambda_moves_towards_delta(value, grows):
+    import optax
+
+    tx = optax.adam(3e-4)
+    log_lambda = jnp.float32(cher.INITIAL_LOG_LAMBDA)
+    state = tx.init(log_lambda)
+    worker_value = jnp.full(8, value)
+    for _ in range(5):
+        log_lambda, state = cher.update_log_lambda(log_lambda, state, worker_value, -2.0, tx)
+    # below delta = -2 the worker needs more help: lambda grows; above it, lambda shrinks
+    assert (float(log_lambda) > cher.INITIAL_LOG_LAMBDA) == grows
+    assert float(log_lambda) != cher.INITIAL_LOG_LAMBDA

@@ -14,7 +14,9 @@ lambda = 0 is plain HRL's manager update.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import optax
 
 from trafjax.hrl import goals
 
@@ -49,3 +51,21 @@ def manager_actor_loss(manager_params, manager_policy, manager_q, worker_q, batc
     hrl = -jnp.mean(manager_q(batch["meta_obs"], goal))
     coop = jnp.mean(cooperative_term(goal, batch, worker_q, goal_indices, relative))
     return hrl - lam * coop
+
+
+INITIAL_LOG_LAMBDA = -4.2  # thesis Ch. 4.4 (lambda about 0.015)
+
+
+def dynamic_lambda_loss(log_lambda, worker_value, delta):
+    """lambda (Q_w + r_w - delta) with lambda = exp(log_lambda); ``worker_value`` (B,) is
+    r_w + Q_w of the batch. Minimised over log-lambda, lambda grows while the worker's value is
+    below ``delta`` and shrinks above it."""
+    return jnp.exp(log_lambda) * jnp.mean(worker_value - delta)
+
+
+def update_log_lambda(log_lambda, opt_state, worker_value, delta, tx):
+    """One optax step (Adam 3e-4 in the thesis) of log-lambda on ``dynamic_lambda_loss``;
+    ``worker_value`` is treated as data. Returns (log_lambda, opt_state)."""
+    grad = jax.grad(dynamic_lambda_loss)(log_lambda, jax.lax.stop_gradient(worker_value), delta)
+    updates, opt_state = tx.update(grad, opt_state, log_lambda)
+    return optax.apply_updates(log_lambda, updates), opt_state
