@@ -105,6 +105,17 @@ def sample_gaussian(key, mean, log_std):
     return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
 
 
+def mean_action_policy(policy_net, policy_params, normalize, low, high):
+    """The deterministic policy of a Gaussian policy network: obs -> its mean action, scaled to
+    [low, high]; ``normalize(obs)`` is applied first."""
+
+    def act(obs):
+        mean, _ = policy_net.apply(policy_params, normalize(obs))
+        return scale_action(mean, low, high)
+
+    return act
+
+
 def scale_action(action, low, high):
     """Map [-1, 1] to [low, high] (clipping first)."""
     action = jnp.clip(action, -1.0, 1.0)

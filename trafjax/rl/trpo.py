@@ -286,11 +286,8 @@ def make_train(config: TRPOConfig, env, env_params) -> Trainer:
         return new_state, metrics
 
     def policy(state: TRPOState):
-        def act(obs):
-            mean, _ = policy_net.apply(state.policy, norm(state.obs_stats, obs))
-            return nets.scale_action(mean, low, high)
-
-        return act
+        return nets.mean_action_policy(policy_net, state.policy,
+                                       lambda obs: norm(state.obs_stats, obs), low, high)
 
     return Trainer(init, iteration, policy, config.num_iterations, config.steps_per_iteration,
                    hyperparameters(config))
