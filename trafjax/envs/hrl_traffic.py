@@ -50,6 +50,34 @@ def _push_frame(frames, obs):
     return jnp.concatenate([frames[1:], obs[None]], axis=0)
 
 
+class GoalSpeedSpaces:
+    """Spaces shared by the HRL traffic envs: ``agents`` controlled AVs with ``features`` entries
+    per frame, ``NUM_FRAMES`` frames, actions in [-1, 1] and one goal speed per AV (m/s)."""
+
+    agents: int
+    features: int
+
+    @property
+    def frame_size(self) -> int:
+        return self.features * self.agents
+
+    @property
+    def goal_indices(self) -> tuple[int, ...]:
+        """Indices of each AV's v_ego in the newest (last) frame of the observation."""
+        base = (NUM_FRAMES - 1) * self.frame_size
+        return tuple(base + self.features * k for k in range(self.agents))
+
+    def observation_space(self, params) -> Box:
+        return Box(0.0, np.inf, (NUM_FRAMES * self.frame_size,))
+
+    def action_space(self, params) -> Box:
+        return Box(np.float32(-1.0), np.float32(1.0), (self.agents,))
+
+    def goal_space(self, params) -> Box:
+        """Desired speed (m/s) of each controlled AV, shape (agents,)."""
+        return Box(np.float32(params.goal_min), np.float32(params.goal_max), (self.agents,))
+
+
 # ---------------------------------------------------------------------------------------------
 # ring-hrl-v0
 # ---------------------------------------------------------------------------------------------
@@ -76,7 +104,7 @@ class RingHRLState:
 
 
 @dataclasses.dataclass(frozen=True)
-class RingHRLEnv(Env):
+class RingHRLEnv(GoalSpeedSpaces, Env):
     """``ring-hrl-v0``: the Ch. 4.9 ring for hierarchical RL.
 
     22 vehicles (21 IDM humans a 1.3, b 2.0, noise 0.2 with sqrt(dt) scaling, 1 AV) on a ring whose
@@ -127,29 +155,15 @@ class RingHRLEnv(Env):
     def av_slots(self) -> np.ndarray:
         return np.flatnonzero(self.scenario.av_mask())
 
-    @property
-    def frame_size(self) -> int:
-        return RING_FEATURES * self.num_av
+    features = RING_FEATURES
 
     @property
-    def goal_indices(self) -> tuple[int, ...]:
-        """Indices of each AV's v_ego in the newest (last) frame of the observation."""
-        base = (NUM_FRAMES - 1) * self.frame_size
-        return tuple(base + RING_FEATURES * k for k in range(self.num_av))
+    def agents(self) -> int:
+        return self.num_av
 
     def default_params(self) -> RingHRLParams:
         sim = self._build()[1].replace(av_accel_min=-0.5, av_accel_max=0.5)
         return RingHRLParams(sim=sim)
-
-    def observation_space(self, params) -> Box:
-        return Box(0.0, np.inf, (NUM_FRAMES * self.frame_size,))
-
-    def action_space(self, params) -> Box:
-        return Box(np.float32(-1.0), np.float32(1.0), (self.num_av,))
-
-    def goal_space(self, params) -> Box:
-        """Desired speed (m/s) of each AV, shape (num_av,)."""
-        return Box(np.float32(params.goal_min), np.float32(params.goal_max), (self.num_av,))
 
     def sim_params(self, params: RingHRLParams, length) -> SimParams:
         return params.sim.replace(road=params.sim.road.replace(length=length))
@@ -220,7 +234,7 @@ class HighwayHRLState:
 
 
 @dataclasses.dataclass(frozen=True)
-class HighwayHRLEnv(Env):
+class HighwayHRLEnv(GoalSpeedSpaces, Env):
     """``highway-hrl-v0``: the Ch. 4.9 single-lane highway for hierarchical RL.
 
     Open road of 2500 m at 30 m/s plus a 300 m downstream segment at 6 m/s (2800 m), fed
@@ -271,30 +285,15 @@ class HighwayHRLEnv(Env):
     def scenario(self) -> Scenario:
         return self._build()[0]
 
-    @property
-    def frame_size(self) -> int:
-        return HIGHWAY_FEATURES * self.num_controlled
+    features = HIGHWAY_FEATURES
 
     @property
-    def goal_indices(self) -> tuple[int, ...]:
-        """Indices of each controlled AV's v_ego in the newest (last) frame."""
-        base = (NUM_FRAMES - 1) * self.frame_size
-        return tuple(base + HIGHWAY_FEATURES * k for k in range(self.num_controlled))
+    def agents(self) -> int:
+        return self.num_controlled
 
     def default_params(self) -> HighwayHRLParams:
         sim = self._build()[1].replace(av_accel_min=-0.5, av_accel_max=0.5)
         return HighwayHRLParams(sim=sim)
-
-    def observation_space(self, params) -> Box:
-        return Box(0.0, np.inf, (NUM_FRAMES * self.frame_size,))
-
-    def action_space(self, params) -> Box:
-        return Box(np.float32(-1.0), np.float32(1.0), (self.num_controlled,))
-
-    def goal_space(self, params) -> Box:
-        """Desired speed (m/s) of each controlled AV slot, shape (num_controlled,)."""
-        return Box(np.float32(params.goal_min), np.float32(params.goal_max),
-                   (self.num_controlled,))
 
     def controlled(self, traffic: TrafficState):
         """(slots (K,) int32, valid (K,) bool) of the K most downstream active AVs, downstream

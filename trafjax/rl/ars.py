@@ -27,20 +27,20 @@ from flax import struct
 
 from trafjax.rl import networks as nets
 from trafjax.rl.es import (
+    PopulationBudget,
     antithetic_members,
     check_population,
     evaluate_population,
     merge_perturbed_obs,
     population_keys,
     population_metrics,
-    population_steps,
 )
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
 
 
 @dataclasses.dataclass(frozen=True)
-class ARSConfig:
+class ARSConfig(PopulationBudget):
     num_iterations: int = 500
     num_directions: int = 25  # 2 x 25 = 50 rollouts per iteration (Ch. 3.3)
     top_b: int = 25  # directions used per update, <= num_directions
@@ -55,11 +55,6 @@ class ARSConfig:
         if not 1 <= self.top_b <= self.num_directions:
             raise ValueError(f"top_b must be in [1, num_directions={self.num_directions}], "
                              f"got {self.top_b}")
-
-    @property
-    def steps_per_iteration(self) -> int:
-        return population_steps(self.num_directions, self.episodes_per_member,
-                                self.episode_length)
 
 
 @struct.dataclass

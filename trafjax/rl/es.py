@@ -36,8 +36,18 @@ OUT_INIT_SCALE = 0.01
 box centre), as with the small-variance output initialisation of Salimans et al."""
 
 
+class PopulationBudget:
+    """Mixin for population configs (``num_directions`` antithetic pairs, ``episodes_per_member``
+    episodes of ``episode_length`` steps): env steps per iteration."""
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return population_steps(self.num_directions, self.episodes_per_member,
+                                self.episode_length)
+
+
 @dataclasses.dataclass(frozen=True)
-class ESConfig:
+class ESConfig(PopulationBudget):
     num_iterations: int = 500
     num_directions: int = 25  # antithetic pairs: 2 x 25 = 50 rollouts per iteration (Ch. 3.3)
     episodes_per_member: int = 1
@@ -52,10 +62,6 @@ class ESConfig:
     def __post_init__(self):
         check_population(self.num_directions, self.episodes_per_member, self.episode_length)
 
-    @property
-    def steps_per_iteration(self) -> int:
-        return population_steps(self.num_directions, self.episodes_per_member,
-                                self.episode_length)
 
 
 @struct.dataclass
