@@ -1,0 +1,359 @@
+"""The ant tasks of the HRL chapter (Ch. 4.9; efficient-hrl / h-baselines) on Brax:
+``ant-maze-v0``, ``ant-four-rooms-v0`` and ``ant-gather-v0``.
+
+Common to all three (numbers in ``reference/parameters.md``, "Ant tasks"):
+
+- Physics: the ant of ``trafjax.ant.model`` on the Brax pipeline of the static option
+  ``pipeline`` (default ``mjx``; see ``trafjax.ant.physics``); one env step = 5 steps of 0.02 s
+  = 0.1 s; horizon 500 steps (``truncated`` at t = 500).
+- Action (8,) motor torques in N m, clipped to [-30, 30], ordered hip_1, ankle_1, ..., ankle_4.
+- Reset: qpos = initial pose (torso at (0, 0, 0.55), hips 0, ankles mid-range) + U(-0.1, 0.1)
+  on each of the 15 entries (quaternion renormalised), qvel = 0.1 N(0, 1).
+- Observation starts with qpos (15,) = torso x, y, z (m), quaternion (w, x, y, z), 8 joint
+  angles (rad), then qvel (14,) (m/s, rad/s): x and y are obs[0] and obs[1].
+- ``goal_indices`` = (0, ..., 14): a manager goal covers qpos[:15]; ``goal_space(params)`` is
+  the range of a *relative* goal: +-10, +-10 m (x, y), +-0.5 m (z), +-1 for each quaternion
+  entry, then +-0.5 rad (hips) and +-0.3 rad (ankles) alternating.
+- Walls act on the torso only (``trafjax.ant.walls.push_out`` after each env step, disc of
+  radius ``wall_radius``); see ``benchmarks/ant_throughput.py`` for what they cost.
+
+Maze and Four Rooms (``AntNavigationEnv``): observation (31,) = qpos, qvel, goal (x, y) (m);
+reward ``-reward_scale * ||xy - goal||`` (0.1 per m); ``info["success"]`` = distance < 5 m (the
+task's success is its value at the last step); no termination (a flipped ant stays flipped, as in
+efficient-hrl). Training goals: ``params.goal_index = -1`` draws one per episode (Maze: uniform in
+[-4, 20]^2; Four Rooms: one of the three corners); ``goal_index = k`` fixes evaluation goal
+``params.eval_goals[k]``, a traced choice (``with_goal``), so one compiled program evaluates all.
+
+Gather (``AntGatherEnv``): observation (49,) = qpos, qvel, 10 apple and 10 bomb range-sensor bins.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from trafjax.ant.model import CTRL_LIMIT, NQ, NU, NV, init_qpos
+from trafjax.ant.physics import AntPhysics, Pipeline, clip_ctrl
+from trafjax.ant.walls import (
+    FOUR_ROOMS_CELL,
+    FOUR_ROOMS_LAYOUT,
+    MAZE_CELL,
+    MAZE_LAYOUT,
+    arena_boxes,
+    layout_boxes,
+    push_out,
+)
+from trafjax.envs.base import Box, Env
+
+HORIZON = 500
+GOAL_RANGE = np.array([10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0] + [0.5, 0.3] * 4, np.float32)
+"""(15,) half-width of a relative goal on qpos[:15] (m for x, y, z; quaternion; rad)."""
+
+
+def _reset_physics(key, physics: AntPhysics, qpos_noise, qvel_noise):
+    """Noisy initial pipeline state (see the module docstring)."""
+    key_q, key_v = jax.random.split(key)
+    q = jnp.asarray(init_qpos()) + jax.random.uniform(key_q, (NQ,), minval=-qpos_noise,
+                                                       maxval=qpos_noise)
+    q = q.at[3:7].set(q[3:7] / jnp.linalg.norm(q[3:7]))
+    qd = qvel_noise * jax.random.normal(key_v, (NV,))
+    return physics.init(q, qd)
+
+
+def _step_physics(physics: AntPhysics, pstate, action, boxes: np.ndarray, wall_radius):
+    """0.1 s of physics, then the torso pushed out of the wall ``boxes``."""
+    pstate = physics.step(pstate, clip_ctrl(action))
+    xy, vxy, _ = push_out(pstate.q[:2], pstate.qd[:2], boxes, wall_radius)
+    return physics.set_root(pstate, xy, vxy)
+
+
+class AntSpaces:
+    """Action, goal and goal-index description shared by the ant tasks."""
+
+    goal_indices: tuple[int, ...] = tuple(range(NQ))
+
+    def action_space(self, params) -> Box:
+        return Box(np.float32(-CTRL_LIMIT), np.float32(CTRL_LIMIT), (NU,))
+
+    def goal_space(self, params) -> Box:
+        """Range of a relative goal on qpos[:15], shape (15,) (see ``GOAL_RANGE``)."""
+        g = np.asarray(params.goal_range, np.float32)
+        return Box(-g, g, (NQ,))
+
+
+# ---------------------------------------------------------------------------------------------
+# ant-maze-v0 and ant-four-rooms-v0
+# ---------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class AntNavigationParams:
+    """Traced constants of Ant Maze / Ant Four Rooms."""
+
+    eval_goals: jnp.ndarray  # (K, 2) m, evaluation goals (Four Rooms: also the training goals)
+    goal_low: jnp.ndarray  # (2,) m, uniform training goals (Maze)
+    goal_high: jnp.ndarray  # (2,) m
+    goal_range: jnp.ndarray  # (15,) half-width of a relative goal
+    goal_index: int = -1  # -1: training goal drawn per episode; k >= 0: eval_goals[k]
+    reward_scale: float = 0.1  # reward = -reward_scale * distance (m)
+    success_distance: float = 5.0  # m
+    wall_radius: float = 0.25  # m, torso radius used against walls
+    qpos_noise: float = 0.1  # U(-a, a) on qpos at reset
+    qvel_noise: float = 0.1  # std of N(0, s^2) on qvel at reset
+
+
+@struct.dataclass
+class AntNavigationState:
+    physics: object  # Brax pipeline state
+    goal: jnp.ndarray  # (2,) m
+    t: jnp.ndarray  # () int32, env steps taken
+
+
+@dataclasses.dataclass(frozen=True)
+class AntNavigationEnv(AntSpaces, Env):
+    """Goal-reaching ant in a maze of wall cells (see the module docstring).
+
+    Static: ``layout`` rows (1 wall, r start), ``cell`` (m), ``goal_sampling`` ("uniform" in
+    [goal_low, goal_high] or "choice" among ``eval_goals``), ``eval_goals``, ``pipeline``.
+    """
+
+    layout: tuple[str, ...] = MAZE_LAYOUT
+    cell: float = MAZE_CELL
+    goal_sampling: Literal["uniform", "choice"] = "uniform"
+    eval_goals: tuple[tuple[float, float], ...] = ((16.0, 0.0), (16.0, 16.0), (0.0, 16.0))
+    goal_low: float = -4.0
+    goal_high: float = 20.0
+    pipeline: Pipeline = "mjx"
+    horizon: int = HORIZON
+    name: str = "ant-navigation"
+
+    def __post_init__(self):
+        if self.goal_sampling not in ("uniform", "choice"):
+            raise ValueError(f"unknown goal_sampling {self.goal_sampling!r}; "
+                             "use uniform or choice")
+        AntPhysics(self.pipeline)  # validates the name
+
+    @property
+    def physics(self) -> AntPhysics:
+        return AntPhysics(self.pipeline)
+
+    @property
+    def walls(self) -> np.ndarray:
+        """(N, 4) wall boxes (x_min, x_max, y_min, y_max), m."""
+        return layout_boxes(self.layout, self.cell)
+
+    def default_params(self) -> AntNavigationParams:
+        return AntNavigationParams(
+            eval_goals=jnp.asarray(self.eval_goals, jnp.float32),
+            goal_low=jnp.full(2, self.goal_low, jnp.float32),
+            goal_high=jnp.full(2, self.goal_high, jnp.float32),
+            goal_range=jnp.asarray(GOAL_RANGE),
+        )
+
+    @staticmethod
+    def with_goal(params: AntNavigationParams, index) -> AntNavigationParams:
+        """Params whose episodes all use evaluation goal ``index`` (-1: training goals)."""
+        return params.replace(goal_index=index)
+
+    def observation_space(self, params) -> Box:
+        return Box(-np.inf, np.inf, (NQ + NV + 2,))
+
+    def draw_goal(self, key, params: AntNavigationParams) -> jnp.ndarray:
+        """(2,) goal in m: the training distribution, or ``eval_goals[goal_index]``."""
+        goals = jnp.asarray(params.eval_goals, jnp.float32)
+        if self.goal_sampling == "uniform":
+            train = jax.random.uniform(key, (2,), minval=params.goal_low, maxval=params.goal_high)
+        else:
+            train = goals[jax.random.randint(key, (), 0, goals.shape[0])]
+        index = jnp.asarray(params.goal_index)
+        fixed = goals[jnp.clip(index, 0, goals.shape[0] - 1)]
+        return jnp.where(index >= 0, fixed, train)
+
+    def obs(self, state: AntNavigationState) -> jnp.ndarray:
+        """(31,) qpos, qvel, goal."""
+        p = state.physics
+        return jnp.concatenate([p.q, p.qd, state.goal]).astype(jnp.float32)
+
+    def reset(self, key, params: AntNavigationParams):
+        key_phys, key_goal = jax.random.split(key)
+        physics = _reset_physics(key_phys, self.physics, params.qpos_noise, params.qvel_noise)
+        state = AntNavigationState(physics=physics, goal=self.draw_goal(key_goal, params),
+                                   t=jnp.zeros((), jnp.int32))
+        return self.obs(state), state
+
+    def step(self, key, state: AntNavigationState, action, params: AntNavigationParams):
+        physics = _step_physics(self.physics, state.physics, action, self.walls,
+                                params.wall_radius)
+        state = state.replace(physics=physics, t=state.t + 1)
+        distance = jnp.linalg.norm(physics.q[:2] - state.goal)
+        reward = -params.reward_scale * distance
+        truncated = state.t >= self.horizon
+        info = {"distance": distance, "success": distance < params.success_distance,
+                "xy": physics.q[:2]}
+        return self.obs(state), state, reward, jnp.zeros((), bool), truncated, info
+
+
+@dataclasses.dataclass(frozen=True)
+class AntMazeEnv(AntNavigationEnv):
+    """``ant-maze-v0``: U-shaped maze of 8 m cells (free cell centres (0, 0) (8, 0) (16, 0)
+    (16, 8) (16, 16) (8, 16) (0, 16)); training goals uniform in [-4, 20]^2, evaluation goals
+    (16, 0), (16, 16), (0, 16)."""
+
+    name: str = "ant-maze-v0"
+
+
+@dataclasses.dataclass(frozen=True)
+class AntFourRoomsEnv(AntNavigationEnv):
+    """``ant-four-rooms-v0``: 13 x 13 cells of 2 m, start (0, 0); goals (20, 0), (0, 20),
+    (20, 20), one drawn per training episode."""
+
+    layout: tuple[str, ...] = FOUR_ROOMS_LAYOUT
+    cell: float = FOUR_ROOMS_CELL
+    goal_sampling: Literal["uniform", "choice"] = "choice"
+    eval_goals: tuple[tuple[float, float], ...] = ((20.0, 0.0), (0.0, 20.0), (20.0, 20.0))
+    name: str = "ant-four-rooms-v0"
+
+
+# ---------------------------------------------------------------------------------------------
+# ant-gather-v0
+# ---------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class AntGatherParams:
+    """Traced constants of Ant Gather."""
+
+    goal_range: jnp.ndarray  # (15,) half-width of a relative goal
+    catch_radius: float = 1.0  # m
+    sensor_range: float = 6.0  # m
+    sensor_span: float = 2.0 * np.pi  # rad (h-baselines; rllab: pi)
+    fall_z_min: float = 0.3  # m, torso height outside [min, max] terminates
+    fall_z_max: float = 1.0  # m
+    wall_radius: float = 0.25  # m
+    qpos_noise: float = 0.1
+    qvel_noise: float = 0.1
+
+
+@struct.dataclass
+class AntGatherState:
+    physics: object  # Brax pipeline state
+    objects: jnp.ndarray  # (num_apples + num_bombs, 2) m, apples first
+    collected: jnp.ndarray  # (num_apples + num_bombs,) bool
+    t: jnp.ndarray  # () int32
+
+
+@dataclasses.dataclass(frozen=True)
+class AntGatherEnv(AntSpaces, Env):
+    """``ant-gather-v0``: 20 x 20 arena (walls at +-11 m), ``num_apples`` apples (+1) and
+    ``num_bombs`` bombs (-1) at distinct even integer coordinates in [-10, 8]^2, at least 2 m
+    from the origin, drawn per episode; caught within 1 m of the torso, once each.
+
+    Observation (49,) = qpos (15,), qvel (14,), ``num_bins`` apple then ``num_bins`` bomb sensor
+    readings: an uncollected object at distance d < 6 m and bearing b (relative to the torso's
+    heading, in [-span/2, span/2)) lights bin floor((b + span/2) / (span / num_bins)) with
+    intensity 1 - d / 6, the brightest object per bin counting. Reward: +1 per apple and -1 per
+    bomb caught this step; a fall (torso z outside [0.3, 1.0] m) terminates with reward 0; the
+    episode also terminates when every object is caught, truncates at 500 steps.
+    """
+
+    num_apples: int = 8
+    num_bombs: int = 8
+    num_bins: int = 10
+    pipeline: Pipeline = "mjx"
+    horizon: int = HORIZON
+    name: str = "ant-gather-v0"
+
+    def __post_init__(self):
+        if self.num_apples + self.num_bombs > len(self.candidate_cells):
+            raise ValueError("too many objects for the free even-coordinate cells")
+        AntPhysics(self.pipeline)  # validates the name
+
+    @property
+    def physics(self) -> AntPhysics:
+        return AntPhysics(self.pipeline)
+
+    @property
+    def walls(self) -> np.ndarray:
+        return arena_boxes()
+
+    @property
+    def candidate_cells(self) -> np.ndarray:
+        """(99, 2) even integer points of [-10, 8]^2 at least 2 m from the origin."""
+        g = np.arange(-10, 9, 2, dtype=np.float32)
+        pts = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+        return pts[np.linalg.norm(pts, axis=-1) >= 2.0]
+
+    @property
+    def is_apple(self) -> np.ndarray:
+        """(num_objects,) bool: apples first, then bombs."""
+        return np.arange(self.num_apples + self.num_bombs) < self.num_apples
+
+    def default_params(self) -> AntGatherParams:
+        return AntGatherParams(goal_range=jnp.asarray(GOAL_RANGE))
+
+    def observation_space(self, params) -> Box:
+        return Box(-np.inf, np.inf, (NQ + NV + 2 * self.num_bins,))
+
+    def sensors(self, q, objects, collected, params: AntGatherParams) -> jnp.ndarray:
+        """(2 num_bins,) apple then bomb readings from torso pose ``q`` (15,)."""
+        w, x, y, z = q[3], q[4], q[5], q[6]
+        yaw = jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        rel = objects - q[:2]
+        dist = jnp.linalg.norm(rel, axis=-1)
+        bearing = jnp.arctan2(rel[:, 1], rel[:, 0]) - yaw
+        bearing = (bearing + np.pi) % (2.0 * np.pi) - np.pi  # [-pi, pi)
+        half = 0.5 * params.sensor_span
+        width = params.sensor_span / self.num_bins
+        bins = jnp.floor((bearing + half) / width).astype(jnp.int32)
+        seen = (~collected) & (dist < params.sensor_range) & (bearing >= -half) & (bearing < half)
+        intensity = jnp.where(seen, 1.0 - dist / params.sensor_range, 0.0)
+        onehot = (bins[:, None] == jnp.arange(self.num_bins)) & seen[:, None]
+        per_bin = jnp.where(onehot, intensity[:, None], 0.0)  # (num_objects, num_bins)
+        apple = jnp.asarray(self.is_apple)[:, None]
+        return jnp.concatenate([jnp.max(jnp.where(apple, per_bin, 0.0), axis=0),
+                                jnp.max(jnp.where(apple, 0.0, per_bin), axis=0)])
+
+    def obs(self, state: AntGatherState, params: AntGatherParams) -> jnp.ndarray:
+        p = state.physics
+        readings = self.sensors(p.q, state.objects, state.collected, params)
+        return jnp.concatenate([p.q, p.qd, readings]).astype(jnp.float32)
+
+    def draw_objects(self, key) -> jnp.ndarray:
+        """(num_objects, 2) distinct candidate cells, apples first."""
+        n = self.num_apples + self.num_bombs
+        cells = jnp.asarray(self.candidate_cells)
+        return cells[jax.random.permutation(key, cells.shape[0])[:n]]
+
+    def reset(self, key, params: AntGatherParams):
+        key_phys, key_obj = jax.random.split(key)
+        physics = _reset_physics(key_phys, self.physics, params.qpos_noise, params.qvel_noise)
+        n = self.num_apples + self.num_bombs
+        state = AntGatherState(physics=physics, objects=self.draw_objects(key_obj),
+                               collected=jnp.zeros(n, bool), t=jnp.zeros((), jnp.int32))
+        return self.obs(state, params), state
+
+    def step(self, key, state: AntGatherState, action, params: AntGatherParams):
+        physics = _step_physics(self.physics, state.physics, action, self.walls,
+                                params.wall_radius)
+        z = physics.q[2]
+        fell = (z < params.fall_z_min) | (z > params.fall_z_max)
+        dist = jnp.linalg.norm(state.objects - physics.q[:2], axis=-1)
+        caught = (~state.collected) & (dist < params.catch_radius) & ~fell
+        sign = jnp.where(jnp.asarray(self.is_apple), 1.0, -1.0)
+        reward = jnp.sum(jnp.where(caught, sign, 0.0))
+        collected = state.collected | caught
+        state = state.replace(physics=physics, collected=collected, t=state.t + 1)
+        terminated = fell | jnp.all(collected)
+        truncated = (state.t >= self.horizon) & ~terminated
+        info = {
+            "apples": jnp.sum(collected & self.is_apple, dtype=jnp.int32),
+            "bombs": jnp.sum(collected & ~self.is_apple, dtype=jnp.int32),
+            "fell": fell,
+            "xy": physics.q[:2],
+        }
+        return self.obs(state, params), state, reward, terminated, truncated, info

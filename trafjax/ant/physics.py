@@ -1,0 +1,128 @@
+"""Brax physics of the ant: one env step = 0.1 s of a Brax pipeline, with torso walls.
+
+Pipelines (``PIPELINES``; the env option ``pipeline``), measured against MuJoCo's C engine on the
+same model by ``benchmarks/ant_throughput.py``:
+
+- ``mjx`` (default): MuJoCo's own equations in JAX (``brax.mjx``), at the model's 0.02 s
+  timestep, 5 substeps; Newton solver with 1 iteration and 4 line-search steps (Brax's
+  settings for its ant). The same model semantics as the MuJoCo reference, and the fastest
+  sound pipeline on CPU.
+- ``spring`` and ``positional``: maximal-coordinate impulse / position-based pipelines. Both blow
+  up or lose contact at 0.02 s, so they run 20 substeps of 0.005 s with Brax's ant constraint
+  constants; their gaits differ visibly from MuJoCo's (softer joints, lower hops).
+- ``generalized``: NaN within a few steps at 0.02 s; it runs 20 substeps of 0.005 s and is the
+  slowest.
+
+Walls act on the torso only and analytically (``trafjax.ant.walls.push_out``) after every env
+step: the torso (x, y) is projected out of the wall boxes inflated by ``wall_radius`` and its
+velocity into the wall is removed. The whole ant moves with the torso (free-joint qpos), legs
+may overlap walls.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from brax.generalized import pipeline as generalized_pipeline
+from brax.io import mjcf
+from brax.mjx import pipeline as mjx_pipeline
+from brax.positional import pipeline as positional_pipeline
+from brax.spring import pipeline as spring_pipeline
+
+from trafjax.ant.model import CTRL_LIMIT, FRAME_SKIP, TIMESTEP, ant_xml
+
+Pipeline = Literal["mjx", "spring", "positional", "generalized"]
+
+PIPELINES = {
+    "mjx": (mjx_pipeline, 1),
+    "spring": (spring_pipeline, 4),
+    "positional": (positional_pipeline, 4),
+    "generalized": (generalized_pipeline, 4),
+}
+"""Pipeline name -> (Brax pipeline module, physics substeps per model timestep of 0.02 s)."""
+
+MAXIMAL_CONSTANTS = {
+    "constraint_stiffness": 4000.0,
+    "constraint_limit_stiffness": 1000.0,
+    "constraint_vel_damping": 20.0,
+    "constraint_ang_damping": 10.0,
+    "joint_scale_pos": 0.5,
+    "joint_scale_ang": 0.2,
+    "ang_damping": 0.0,
+}
+"""Brax's ant constants of the maximal-coordinate (spring / positional) pipelines."""
+
+
+@functools.cache
+def system(pipeline: Pipeline):
+    """The Brax ``System`` of the ant for ``pipeline`` (cached; physics timestep set)."""
+    with jax.ensure_compile_time_eval():  # concrete arrays even when first built under jit
+        sys = mjcf.loads(ant_xml())
+        substeps = PIPELINES[pipeline][1]
+        sys = sys.tree_replace({"opt.timestep": TIMESTEP / substeps})
+        if pipeline == "mjx":
+            sys = sys.tree_replace({"opt.solver": mujoco.mjtSolver.mjSOL_NEWTON,
+                                    "opt.iterations": 1, "opt.ls_iterations": 4})
+        elif pipeline in ("spring", "positional"):
+            sys = sys.replace(**MAXIMAL_CONSTANTS)
+    return sys
+
+
+@dataclasses.dataclass(frozen=True)
+class AntPhysics:
+    """Static handle on one pipeline: ``init(q, qd)``, ``step(state, ctrl)`` (0.1 s),
+    ``set_root(state, xy, vxy)``. ``q`` (15,) and ``qd`` (14,) as in ``trafjax.ant.model``."""
+
+    pipeline: Pipeline = "mjx"
+
+    def __post_init__(self):
+        if self.pipeline not in PIPELINES:
+            raise ValueError(f"unknown pipeline {self.pipeline!r}; "
+                             f"use one of {', '.join(PIPELINES)}")
+
+    @property
+    def _module(self):
+        return PIPELINES[self.pipeline][0]
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per env step (0.1 s)."""
+        return FRAME_SKIP * PIPELINES[self.pipeline][1]
+
+    def init(self, q, qd):
+        """Brax pipeline state at generalized position ``q`` (15,) and velocity ``qd`` (14,)."""
+        return self._module.init(system(self.pipeline), q, qd)
+
+    def step(self, state, ctrl):
+        """Advance 0.1 s with motor torques ``ctrl`` (8,) N m held constant."""
+        sys, module = system(self.pipeline), self._module
+
+        def one(s, _):
+            return module.step(sys, s, ctrl), None
+
+        return jax.lax.scan(one, state, None, self.substeps)[0]
+
+    def set_root(self, state, xy, vxy):
+        """The state with torso position (x, y) = ``xy`` and velocity ``vxy``, the rest of the
+        ant moved rigidly with it. On ``mjx`` only qpos / qvel change (``mjx.step`` recomputes
+        everything from them); the other pipelines are re-initialised from (q, qd)."""
+        q = state.q.at[:2].set(xy)
+        qd = state.qd.at[:2].set(vxy)
+        if self.pipeline == "mjx":
+            return state.replace(q=q, qd=qd, qpos=q, qvel=qd)
+        return self.init(q, qd)
+
+
+def torso(state):
+    """(xy (2,) m, z () m, vxy (2,) m/s) of the torso."""
+    return state.q[:2], state.q[2], state.qd[:2]
+
+
+def clip_ctrl(action) -> jnp.ndarray:
+    """Action (8,) -> motor torques clipped to the +-30 N m range, float32."""
+    return jnp.clip(jnp.asarray(action, jnp.float32), -CTRL_LIMIT, CTRL_LIMIT)
