@@ -8,10 +8,30 @@ from trafjax.envs.base import Env
 from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
 from trafjax.envs.ring import RingEnv
 
+
+def _ant(class_name: str) -> Callable[..., Env]:
+    """Constructor of the ant env ``trafjax.ant.<class_name>``, imported on first use so that
+    trafjax imports without Brax."""
+
+    def build(**options) -> Env:
+        try:
+            import trafjax.ant as ant
+        except ImportError as e:
+            raise ImportError(f"the ant tasks need Brax and MuJoCo ({e}); install them with "
+                              'pip install -e ".[ant]"') from e
+        return getattr(ant, class_name)(**options)
+
+    build.__name__ = build.__qualname__ = class_name
+    return build
+
+
 REGISTRY: dict[str, Callable[..., Env]] = {
     "ring-v0": RingEnv,
     "ring-hrl-v0": RingHRLEnv,
     "highway-hrl-v0": HighwayHRLEnv,
+    "ant-maze-v0": _ant("AntMazeEnv"),
+    "ant-four-rooms-v0": _ant("AntFourRoomsEnv"),
+    "ant-gather-v0": _ant("AntGatherEnv"),
 }
 """Environment name -> constructor taking the env's static options as keywords."""
 
