@@ -36,6 +36,20 @@ LEG_DIRECTIONS = ((1, 1), (-1, 1), (-1, -1), (1, -1))
 ANKLE_RANGES_DEG = ((30.0, 70.0), (-70.0, -30.0), (-70.0, -30.0), (30.0, 70.0))
 HIP_RANGE_DEG = (-30.0, 30.0)
 
+MAXIMAL_CONSTANTS = {
+    "constraint_stiffness": 4000.0,
+    "constraint_limit_stiffness": 1000.0,
+    "constraint_vel_damping": 20.0,
+    "constraint_ang_damping": 10.0,
+    "joint_scale_pos": 0.5,
+    "joint_scale_ang": 0.2,
+    "ang_damping": 0.0,
+    "spring_mass_scale": 1.0,
+    "spring_inertia_scale": 1.0,
+}
+"""Brax's ant constants of its maximal-coordinate (spring / positional) pipelines, written as
+MJCF ``<custom>`` numerics (MuJoCo and the other pipelines ignore them)."""
+
 
 def init_qpos() -> np.ndarray:
     """(15,) initial qpos: torso at (0, 0, 0.55) upright, hips at 0, ankles at the middle of
@@ -71,6 +85,8 @@ def _leg(k: int) -> str:
 def ant_xml() -> str:
     """The ant MJCF (a floor plane and the ant; see the module docstring)."""
     q0 = " ".join(f"{v:.6g}" for v in init_qpos())
+    constants = "".join(f'\n    <numeric name="{k}" data="{v:g}"/>'
+                        for k, v in MAXIMAL_CONSTANTS.items())
     legs = "".join(_leg(k) for k in range(1, 5))
     motors = "\n".join(
         f'    <motor name="{j}_{k}" joint="{j}_{k}" gear="1" ctrllimited="true" '
@@ -80,7 +96,7 @@ def ant_xml() -> str:
   <compiler angle="degree" inertiafromgeom="true"/>
   <option timestep="{TIMESTEP}" integrator="Euler" cone="pyramidal"/>
   <custom>
-    <numeric name="init_qpos" data="{q0}"/>
+    <numeric name="init_qpos" data="{q0}"/>{constants}
   </custom>
   <default>
     <joint limited="true" armature="1" damping="1"/>

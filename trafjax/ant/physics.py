@@ -4,14 +4,19 @@ Pipelines (``PIPELINES``; the env option ``pipeline``), measured against MuJoCo'
 same model by ``benchmarks/ant_throughput.py``:
 
 - ``mjx`` (default): MuJoCo's own equations in JAX (``brax.mjx``), at the model's 0.02 s
-  timestep, 5 substeps; Newton solver with 1 iteration and 4 line-search steps (Brax's
-  settings for its ant). The same model semantics as the MuJoCo reference, and the fastest
-  sound pipeline on CPU.
+  timestep, 5 substeps; Newton solver with 1 iteration and 4 line-search steps and implicit
+  Euler damping off (Brax's settings for its ant). With Euler damping on (MuJoCo's default)
+  and 1 iteration, 16 of 64 random-torque rollouts of 5 s went NaN; with it off none did, and
+  the torso heights match MuJoCo C's (mean 0.57 m both). The same model as the MuJoCo
+  reference, and the fastest sound pipeline on CPU.
 - ``spring`` and ``positional``: maximal-coordinate impulse / position-based pipelines. Both blow
   up or lose contact at 0.02 s, so they run 20 substeps of 0.005 s with Brax's ant constraint
-  constants; their gaits differ visibly from MuJoCo's (softer joints, lower hops).
+  constants (``trafjax.ant.model.MAXIMAL_CONSTANTS``).
 - ``generalized``: NaN within a few steps at 0.02 s; it runs 20 substeps of 0.005 s and is the
   slowest.
+
+``benchmarks/ant_throughput.py`` checks each against MuJoCo C (standing height, random-torque
+torso heights) and times them.
 
 Walls act on the torso only and analytically (``trafjax.ant.walls.push_out``) after every env
 step: the torso (x, y) is projected out of the wall boxes inflated by ``wall_radius`` and its
@@ -46,18 +51,6 @@ PIPELINES = {
 }
 """Pipeline name -> (Brax pipeline module, physics substeps per model timestep of 0.02 s)."""
 
-MAXIMAL_CONSTANTS = {
-    "constraint_stiffness": 4000.0,
-    "constraint_limit_stiffness": 1000.0,
-    "constraint_vel_damping": 20.0,
-    "constraint_ang_damping": 10.0,
-    "joint_scale_pos": 0.5,
-    "joint_scale_ang": 0.2,
-    "ang_damping": 0.0,
-}
-"""Brax's ant constants of the maximal-coordinate (spring / positional) pipelines."""
-
-
 @functools.cache
 def system(pipeline: Pipeline):
     """The Brax ``System`` of the ant for ``pipeline`` (cached; physics timestep set)."""
@@ -67,9 +60,8 @@ def system(pipeline: Pipeline):
         sys = sys.tree_replace({"opt.timestep": TIMESTEP / substeps})
         if pipeline == "mjx":
             sys = sys.tree_replace({"opt.solver": mujoco.mjtSolver.mjSOL_NEWTON,
-                                    "opt.iterations": 1, "opt.ls_iterations": 4})
-        elif pipeline in ("spring", "positional"):
-            sys = sys.replace(**MAXIMAL_CONSTANTS)
+                                    "opt.iterations": 1, "opt.ls_iterations": 4,
+                                    "opt.disableflags": mujoco.mjtDisableBit.mjDSBL_EULERDAMP})
     return sys
 
 

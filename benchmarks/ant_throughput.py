@@ -1,0 +1,205 @@
+"""Ant task throughput on Brax pipelines against MuJoCo's C engine on the same ant model.
+
+    python benchmarks/ant_throughput.py [--json] [--batch-sizes 1,8,64,256,1024]
+        [--pipelines mjx,spring,positional] [--tasks ant-maze-v0,ant-four-rooms-v0,ant-gather-v0]
+
+Parts:
+- ``physics``: per pipeline, is the physics sound? The ant standing with zero torques for 2 s
+  (torso height after, m) and 16 random-torque rollouts of 5 s (mean / max torso height, all
+  finite), next to the same for MuJoCo C (``mujoco.mj_step``, the same MJCF). A pipeline is
+  ``sound`` when everything is finite, the standing height is within 5 cm of MuJoCo's and the
+  mean torso height under random torques within 10 cm of MuJoCo's.
+- ``rows``: env steps/s of ``env.step`` (``jax.vmap`` over ``batch`` envs, ``steps`` steps in one
+  ``lax.scan``, random torques), with the compile time of the first call: every task on the
+  first sound pipeline of ``--pipelines`` (the default, ``mjx``), with ``ant-maze-v0 (no
+  walls)``, the maze env with an empty layout, for the cost of the walls; ``ant-maze-v0`` on the
+  other sound pipelines at the batch sizes up to 64 (the physics is the same in every task, and
+  ``generalized`` runs about 200 env steps/s).
+- ``mujoco``: one env stepped by MuJoCo C (``mj_step`` x 5 per env step in a Python loop, random
+  torques), and the ratio of each task's best Brax rate to it.
+
+With ``--json`` it prints one JSON object with all of the above.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from trafjax.ant import AntNavigationEnv, AntPhysics
+from trafjax.ant.model import CTRL_LIMIT, FRAME_SKIP, ant_xml, init_qpos
+from trafjax.envs import make
+
+TASKS = ("ant-maze-v0", "ant-four-rooms-v0", "ant-gather-v0")
+NO_WALLS = "ant-maze-v0 (no walls)"
+
+
+def mujoco_model():
+    model = mujoco.MjModel.from_xml_string(ant_xml())
+    return model, mujoco.MjData(model)
+
+
+def mujoco_physics(seconds_stand: float = 2.0, seconds_random: float = 5.0, runs: int = 16):
+    """Standing height and random-torque torso heights under MuJoCo C."""
+    model, data = mujoco_model()
+    data.qpos[:] = init_qpos()
+    for _ in range(int(round(seconds_stand / model.opt.timestep))):
+        mujoco.mj_step(model, data)
+    stand = float(data.qpos[2])
+    rng = np.random.default_rng(0)
+    zs = []
+    for _ in range(runs):
+        mujoco.mj_resetData(model, data)
+        data.qpos[:] = init_qpos()
+        for _ in range(int(round(seconds_random / 0.1))):
+            data.ctrl[:] = rng.uniform(-CTRL_LIMIT, CTRL_LIMIT, 8)
+            for _ in range(FRAME_SKIP):
+                mujoco.mj_step(model, data)
+            zs.append(data.qpos[2])
+    zs = np.asarray(zs)
+    return {"pipeline": "mujoco C", "stand_z": stand, "random_z_mean": float(zs.mean()),
+            "random_z_max": float(zs.max()), "finite": bool(np.all(np.isfinite(zs)))}
+
+
+def brax_physics(pipeline: str, reference: dict, runs: int = 16) -> dict:
+    """The checks of ``mujoco_physics`` on one Brax pipeline (0.1 s steps of ``AntPhysics``)."""
+    physics = AntPhysics(pipeline)
+    q0, qd0 = jnp.asarray(init_qpos()), jnp.zeros(14)
+
+    @jax.jit
+    def run(key):
+        stand = jax.lax.scan(lambda s, _: (physics.step(s, jnp.zeros(8)), None),
+                             physics.init(q0, qd0), None, 20)[0]
+
+        def one(k):
+            def body(s, kk):
+                a = jax.random.uniform(kk, (8,), minval=-CTRL_LIMIT, maxval=CTRL_LIMIT)
+                s = physics.step(s, a)
+                return s, s.q[2]
+
+            return jax.lax.scan(body, physics.init(q0, qd0), jax.random.split(k, 50))[1]
+
+        return stand.q[2], jax.vmap(one)(jax.random.split(key, runs))
+
+    stand, zs = jax.device_get(run(jax.random.key(0)))
+    finite = bool(np.isfinite(stand) and np.all(np.isfinite(zs)))
+    out = {"pipeline": pipeline, "stand_z": float(stand), "random_z_mean": float(np.mean(zs)),
+           "random_z_max": float(np.max(zs)), "finite": finite}
+    out["sound"] = bool(finite and abs(out["stand_z"] - reference["stand_z"]) < 0.05
+                        and abs(out["random_z_mean"] - reference["random_z_mean"]) < 0.1)
+    return out
+
+
+def make_env(task: str, pipeline: str):
+    if task == NO_WALLS:
+        env = AntNavigationEnv(layout=("r",), pipeline=pipeline, name=NO_WALLS)
+        return env, env.default_params()
+    return make(task, pipeline=pipeline)
+
+
+def env_row(task: str, pipeline: str, batch: int, steps: int) -> dict:
+    env, params = make_env(task, pipeline)
+
+    @jax.jit
+    def run(key):
+        k_reset, k_run = jax.random.split(key)
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, batch),
+                                                         params)
+
+        def body(s, k):
+            k_act, k_step = jax.random.split(k)
+            a = jax.random.uniform(k_act, (batch, 8), minval=-CTRL_LIMIT, maxval=CTRL_LIMIT)
+            step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+            _, s, reward, *_ = step(jax.random.split(k_step, batch), s, a, params)
+            return s, reward
+
+        return jax.lax.scan(body, state, jax.random.split(k_run, steps))[1]
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(jax.random.key(0)))
+    t1 = time.perf_counter()
+    rewards = jax.block_until_ready(run(jax.random.key(1)))
+    t2 = time.perf_counter()
+    return {"task": task, "pipeline": pipeline, "batch": batch, "steps": steps,
+            "compile_s": (t1 - t0) - (t2 - t1), "env_steps_per_s": batch * steps / (t2 - t1),
+            "finite": bool(jnp.all(jnp.isfinite(rewards)))}
+
+
+def mujoco_row(steps: int = 1000) -> dict:
+    """One ant stepped by MuJoCo C: random torques, ``mj_step`` x 5 per env step."""
+    model, data = mujoco_model()
+    data.qpos[:] = init_qpos()
+    actions = np.random.default_rng(0).uniform(-CTRL_LIMIT, CTRL_LIMIT, (steps, 8))
+    t0 = time.perf_counter()
+    for a in actions:
+        data.ctrl[:] = a
+        for _ in range(FRAME_SKIP):
+            mujoco.mj_step(model, data)
+    return {"task": "ant (physics only)", "pipeline": "mujoco C", "batch": 1, "steps": steps,
+            "compile_s": 0.0, "env_steps_per_s": steps / (time.perf_counter() - t0),
+            "finite": bool(np.all(np.isfinite(data.qpos)))}
+
+
+def steps_for(batch: int) -> int:
+    """Timed steps per run: about 4096 env steps, between 10 and 200 scan steps."""
+    return int(np.clip(4096 // batch, 10, 200))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch-sizes", default="1,8,64,256,1024")
+    p.add_argument("--pipelines", default="mjx,spring,positional,generalized",
+                   help="Brax pipelines to check against MuJoCo C; the sound ones are timed")
+    p.add_argument("--tasks", default=",".join(TASKS))
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    batches = [int(b) for b in args.batch_sizes.split(",")]
+    tasks = args.tasks.split(",")
+
+    reference = mujoco_physics()
+    physics = [reference] + [brax_physics(name, reference)
+                             for name in args.pipelines.split(",")]
+    sound = [r["pipeline"] for r in physics if r.get("sound")]
+
+    rows = []
+    for k, pipeline in enumerate(sound):
+        timed = tasks if k == 0 else [t for t in tasks if t == "ant-maze-v0"]
+        if k == 0 and "ant-maze-v0" in timed:
+            timed = [*timed, NO_WALLS]
+        for task in timed:
+            for batch in batches if k == 0 else [b for b in batches if b <= 64]:
+                rows.append(env_row(task, pipeline, batch, steps_for(batch)))
+                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    mj = mujoco_row()
+    ratios = {task: max((r["env_steps_per_s"] for r in rows if r["task"] == task), default=0.0)
+              / mj["env_steps_per_s"] for task in tasks}
+    result = {"device": str(jax.devices()[0]), "physics": physics, "rows": rows + [mj],
+              "mujoco_env_steps_per_s": mj["env_steps_per_s"], "best_ratio_vs_mujoco": ratios}
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"Ant tasks on {result['device']}; one env step = 0.1 s of physics")
+    print(f"{'physics':<12} {'stand z':>8} {'rand z mean':>12} {'rand z max':>11} {'sound':>6}")
+    for r in physics:
+        print(f"{r['pipeline']:<12} {r['stand_z']:>8.3f} {r['random_z_mean']:>12.3f} "
+              f"{r['random_z_max']:>11.3f} {str(r.get('sound', 'ref')):>6}")
+    print(f"{'task':<24} {'pipeline':<11} {'batch':>6} {'steps':>6} {'compile s':>10} "
+          f"{'env steps/s':>12}")
+    for r in rows + [mj]:
+        print(f"{r['task']:<24} {r['pipeline']:<11} {r['batch']:>6} {r['steps']:>6} "
+              f"{r['compile_s']:>10.1f} {r['env_steps_per_s']:>12.4g}")
+    for task, ratio in ratios.items():
+        print(f"{task}: best Brax / MuJoCo C = {ratio:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
