@@ -11,10 +11,14 @@ Parts:
   mean torso height under random torques within 10 cm of MuJoCo's.
 - ``rows``: env steps/s of ``env.step`` (``jax.vmap`` over ``batch`` envs, ``steps`` steps in one
   ``lax.scan``, random torques), with the compile time of the first call: every task on the
-  first sound pipeline of ``--pipelines`` (the default, ``mjx``), with ``ant-maze-v0 (no
-  walls)``, the maze env with an empty layout, for the cost of the walls; ``ant-maze-v0`` on the
+  first sound pipeline of ``--pipelines`` (the default, ``mjx``); ``ant-maze-v0`` on the
   other sound pipelines at the batch sizes up to 64 (the physics is the same in every task, and
-  ``generalized`` runs about 200 env steps/s).
+  ``generalized`` runs about 200 env steps/s); and every task at the largest batch split over
+  the machine's cores as XLA host devices (``x2 dev``; this script sets
+  ``XLA_FLAGS=--xla_force_host_platform_device_count=2``). Each rate is the best of 3 timed
+  calls.
+- ``walls``: the cost of the analytic walls: the maze with an empty layout (no walls), the maze
+  (6 boxes) and Four Rooms (14 boxes) timed in turn at one batch size (256 or the largest below).
 - ``mujoco``: one env stepped by MuJoCo C (``mj_step`` x 5 per env step in a Python loop, random
   torques), and the ratio of each task's best Brax rate to it.
 
@@ -25,17 +29,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import mujoco
-import numpy as np
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
-from trafjax.ant import AntNavigationEnv, AntPhysics
-from trafjax.ant.model import CTRL_LIMIT, FRAME_SKIP, ant_xml, init_qpos
-from trafjax.envs import make
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import NamedSharding  # noqa: E402
+from jax.sharding import PartitionSpec as P  # noqa: E402
+
+from trafjax.ant import AntNavigationEnv, AntPhysics  # noqa: E402
+from trafjax.ant.model import CTRL_LIMIT, FRAME_SKIP, ant_xml, init_qpos  # noqa: E402
+from trafjax.envs import make  # noqa: E402
 
 TASKS = ("ant-maze-v0", "ant-four-rooms-v0", "ant-gather-v0")
 NO_WALLS = "ant-maze-v0 (no walls)"
@@ -104,32 +113,71 @@ def make_env(task: str, pipeline: str):
     return make(task, pipeline=pipeline)
 
 
-def env_row(task: str, pipeline: str, batch: int, steps: int) -> dict:
+def compiled_rollout(task: str, pipeline: str, batch: int, steps: int, devices: int = 1):
+    """(jitted run(key) -> rewards (steps, batch), key maker): ``steps`` vmapped env steps of
+    ``batch`` envs with random torques in one scan. With ``devices`` > 1 the batch is split over
+    that many XLA host devices (``shard_map``, one CPU thread each)."""
     env, params = make_env(task, pipeline)
+    local = batch // devices
 
-    @jax.jit
     def run(key):
+        key = key[0] if key.shape else key  # a block of one key under shard_map
         k_reset, k_run = jax.random.split(key)
-        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, batch),
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, local),
                                                          params)
 
         def body(s, k):
             k_act, k_step = jax.random.split(k)
-            a = jax.random.uniform(k_act, (batch, 8), minval=-CTRL_LIMIT, maxval=CTRL_LIMIT)
+            a = jax.random.uniform(k_act, (local, 8), minval=-CTRL_LIMIT, maxval=CTRL_LIMIT)
             step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-            _, s, reward, *_ = step(jax.random.split(k_step, batch), s, a, params)
+            _, s, reward, *_ = step(jax.random.split(k_step, local), s, a, params)
             return s, reward
 
         return jax.lax.scan(body, state, jax.random.split(k_run, steps))[1]
 
+    if devices == 1:
+        return jax.jit(run), jax.random.key
+    mesh = jax.make_mesh((devices,), ("batch",))
+    run = jax.shard_map(run, mesh=mesh, in_specs=P("batch"), out_specs=P(None, "batch"),
+                        check_vma=False)
+    sharding = NamedSharding(mesh, P("batch"))
+    return jax.jit(run), lambda i: jax.device_put(jax.random.split(jax.random.key(i), devices),
+                                                  sharding)
+
+
+def timed_call(run, key) -> tuple[float, jnp.ndarray]:
     t0 = time.perf_counter()
-    jax.block_until_ready(run(jax.random.key(0)))
-    t1 = time.perf_counter()
-    rewards = jax.block_until_ready(run(jax.random.key(1)))
-    t2 = time.perf_counter()
-    return {"task": task, "pipeline": pipeline, "batch": batch, "steps": steps,
-            "compile_s": (t1 - t0) - (t2 - t1), "env_steps_per_s": batch * steps / (t2 - t1),
-            "finite": bool(jnp.all(jnp.isfinite(rewards)))}
+    out = jax.block_until_ready(run(key))
+    return time.perf_counter() - t0, out
+
+
+def env_row(task: str, pipeline: str, batch: int, steps: int, devices: int = 1,
+            repeats: int = 3) -> dict:
+    """Compile time (first call) and env steps/s (best of ``repeats`` calls) of one rollout."""
+    run, key = compiled_rollout(task, pipeline, batch, steps, devices)
+    first, _ = timed_call(run, key(0))
+    times, rewards = zip(*(timed_call(run, key(i + 1)) for i in range(repeats)), strict=True)
+    best = min(times)
+    name = pipeline if devices == 1 else f"{pipeline} x{devices} dev"
+    return {"task": task, "pipeline": name, "batch": batch, "steps": steps,
+            "compile_s": first - best, "env_steps_per_s": batch * steps / best,
+            "finite": bool(jnp.all(jnp.isfinite(rewards[-1])))}
+
+
+def wall_cost(pipeline: str, batch: int, steps: int, repeats: int = 5) -> dict:
+    """Env steps/s of the maze without walls, with its 6 wall boxes and Four Rooms (14 boxes),
+    timed in turn (best of ``repeats`` each) so that a busy machine slows all alike."""
+    tasks = (NO_WALLS, "ant-maze-v0", "ant-four-rooms-v0")
+    runs = {t: compiled_rollout(t, pipeline, batch, steps) for t in tasks}
+    for run, key in runs.values():
+        timed_call(run, key(0))
+    best = dict.fromkeys(tasks, np.inf)
+    for i in range(repeats):
+        for t, (run, key) in runs.items():
+            best[t] = min(best[t], timed_call(run, key(i + 1))[0])
+    rate = {t: batch * steps / best[t] for t in tasks}
+    return {"pipeline": pipeline, "batch": batch, "steps": steps, "env_steps_per_s": rate,
+            "cost_vs_no_walls": {t: rate[NO_WALLS] / rate[t] - 1.0 for t in tasks[1:]}}
 
 
 def mujoco_row(steps: int = 1000) -> dict:
@@ -172,16 +220,25 @@ def main(argv=None) -> int:
     rows = []
     for k, pipeline in enumerate(sound):
         timed = tasks if k == 0 else [t for t in tasks if t == "ant-maze-v0"]
-        if k == 0 and "ant-maze-v0" in timed:
-            timed = [*timed, NO_WALLS]
         for task in timed:
             for batch in batches if k == 0 else [b for b in batches if b <= 64]:
                 rows.append(env_row(task, pipeline, batch, steps_for(batch)))
                 print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    devices = len(jax.devices())
+    if sound and devices > 1:  # the largest batch of every task split over the host devices
+        for task in tasks:
+            batch = max(batches)
+            rows.append(env_row(task, sound[0], batch, steps_for(batch), devices=devices))
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    walls = None
+    if sound:
+        batch = max(b for b in batches if b <= 256) if min(batches) <= 256 else min(batches)
+        walls = wall_cost(sound[0], batch, steps_for(batch))
     mj = mujoco_row()
     ratios = {task: max((r["env_steps_per_s"] for r in rows if r["task"] == task), default=0.0)
               / mj["env_steps_per_s"] for task in tasks}
     result = {"device": str(jax.devices()[0]), "physics": physics, "rows": rows + [mj],
+              "walls": walls,
               "mujoco_env_steps_per_s": mj["env_steps_per_s"], "best_ratio_vs_mujoco": ratios}
     if args.json:
         print(json.dumps(result))
@@ -196,6 +253,10 @@ def main(argv=None) -> int:
     for r in rows + [mj]:
         print(f"{r['task']:<24} {r['pipeline']:<11} {r['batch']:>6} {r['steps']:>6} "
               f"{r['compile_s']:>10.1f} {r['env_steps_per_s']:>12.4g}")
+    if walls:
+        cost = ", ".join(f"{t} {100 * c:+.1f}%" for t, c in walls["cost_vs_no_walls"].items())
+        print(f"walls on {walls['pipeline']}, batch {walls['batch']}: time per step vs no walls: "
+              f"{cost}")
     for task, ratio in ratios.items():
         print(f"{task}: best Brax / MuJoCo C = {ratio:.2f}x")
     return 0

@@ -102,17 +102,13 @@ class AntPhysics:
     def set_root(self, state, xy, vxy):
         """The state with torso position (x, y) = ``xy`` and velocity ``vxy``, the rest of the
         ant moved rigidly with it. On ``mjx`` only qpos / qvel change (``mjx.step`` recomputes
-        everything from them); the other pipelines are re-initialised from (q, qd)."""
+        everything from them); the other pipelines are re-initialised from (q, qd), which on
+        ``spring`` / ``positional`` also closes any joint gaps of their maximal coordinates."""
         q = state.q.at[:2].set(xy)
         qd = state.qd.at[:2].set(vxy)
         if self.pipeline == "mjx":
             return state.replace(q=q, qd=qd, qpos=q, qvel=qd)
         return self.init(q, qd)
-
-
-def torso(state):
-    """(xy (2,) m, z () m, vxy (2,) m/s) of the torso."""
-    return state.q[:2], state.q[2], state.qd[:2]
 
 
 def clip_ctrl(action) -> jnp.ndarray:
