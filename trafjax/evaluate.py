@@ -24,6 +24,7 @@ import numpy as np
 
 from trafjax.envs import make, registered
 from trafjax.envs.ring import RingEnv, RingParams
+from trafjax.rl.trainer import with_memory
 from trafjax.sim import energy, metrics, models, plot, scenarios
 from trafjax.sim.step import Frame
 
@@ -59,18 +60,23 @@ def uniform_flow_speed(env: RingEnv, params: RingParams, length):
 def run_episode(env: RingEnv, params: RingParams, key, policy=None):
     """One episode at ``params`` (fix the length with length_min = length_max); returns the
     ``Frame`` of every control step (leading axis = horizon). ``policy(obs) -> action``; the
-    default sends zero actions (ignored by built-in controllers)."""
+    default sends zero actions (ignored by built-in controllers). A ``PolicyWithMemory`` (a
+    hierarchy's manager and worker) carries its memory along the episode."""
     key_reset, key_run = jax.random.split(key)
     obs, state = env.reset(key_reset, params)
-    zero = jnp.zeros(env.action_space(params).shape)
+    if policy is None:
+        zero = jnp.zeros(env.action_space(params).shape)
+        policy = lambda obs: zero  # noqa: E731
+    policy = with_memory(policy)
 
     def body(carry, k):
-        obs, state = carry
-        action = zero if policy is None else policy(obs)
+        obs, state, memory = carry
+        action, memory = policy.step(memory, obs)
         obs, state, *_ = env.step(k, state, action, params)
-        return (obs, state), Frame.of(state.traffic)
+        return (obs, state, memory), Frame.of(state.traffic)
 
-    _, frames = jax.lax.scan(body, (obs, state), jax.random.split(key_run, env.horizon))
+    _, frames = jax.lax.scan(body, (obs, state, policy.init(obs)),
+                             jax.random.split(key_run, env.horizon))
     return frames
 
 
@@ -131,18 +137,22 @@ def evaluate_lengths(env: RingEnv, params: RingParams, lengths, seeds: int, key,
     return rows
 
 
-def policy_timespace(env: RingEnv, params: RingParams, policy, path, length: int = 260,
-                     title: str = "", seed: int = 0, warmup_steps: int | None = None):
-    """Time-space diagram of one episode at ring length ``length`` driven by ``policy``
-    (after ``warmup_steps`` all-human steps, the env's own warm-up by default)."""
+def policy_timespace(env, params, policy, path, length: int = 260, title: str = "",
+                     seed: int = 0, warmup_steps: int | None = None):
+    """Time-space diagram of one episode driven by ``policy`` (after ``warmup_steps`` all-human
+    steps, the env's own warm-up by default). Ring envs run at ring length ``length`` (m); open
+    roads (no ``length_min`` in their params) ignore it."""
     if warmup_steps is not None:
         env = dataclasses.replace(env, warmup_steps=warmup_steps)
-    fixed = params.replace(length_min=length, length_max=length)
-    frames = jax.jit(lambda k: run_episode(env, fixed, k, policy))(jax.random.PRNGKey(seed))
+    ring_road = hasattr(params, "length_min")
+    if ring_road:
+        params = params.replace(length_min=length, length_max=length)
+        title = f"{title} (L = {length} m)".strip()
+    frames = jax.jit(lambda k: run_episode(env, params, k, policy))(jax.random.PRNGKey(seed))
     plot.time_space_diagram(np.asarray(frames.time), np.asarray(frames.position),
                             np.asarray(frames.speed), np.asarray(frames.active),
-                            ring_length=float(length), max_speed=8.0,
-                            title=f"{title} (L = {length} m)".strip(), path=path)
+                            ring_length=float(length) if ring_road else None,
+                            max_speed=8.0 if ring_road else None, title=title, path=path)
 
 
 def controller_env(env_name: str, controller: str, fs_variant: str, calibration_length: float,

@@ -30,6 +30,7 @@ ALGORITHMS = {
     "td3": ("trafjax.rl.td3", "TD3Config"),
     "es": ("trafjax.rl.es", "ESConfig"),
     "ars": ("trafjax.rl.ars", "ARSConfig"),
+    "hierarchy": ("trafjax.hrl.hierarchy", "HierarchyConfig"),
 }
 """Algorithm name -> (module with ``make_train``, its config dataclass)."""
 
@@ -132,8 +133,14 @@ def parse_value(key: str, text: str, typ):
 
 
 def coerce(key: str, value, typ):
-    """``value`` as ``typ`` (int, float, bool, str, tuple[int, ...]) or an ExperimentError."""
+    """``value`` as ``typ`` (int, float, bool, str, tuple[int, ...], a Literal of strings) or an
+    ExperimentError."""
     origin = typing.get_origin(typ)
+    if origin is typing.Literal:
+        if value in typing.get_args(typ):
+            return value
+        raise ExperimentError(f"--set {key}: expected one of {typing.get_args(typ)}, "
+                              f"got {value!r}")
     ok = {
         bool: isinstance(value, bool),
         int: isinstance(value, int) and not isinstance(value, bool),

@@ -26,7 +26,7 @@ from trafjax.checkpoint import Checkpointer
 from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
 from trafjax.experiments import Experiment, algorithm_module, from_dict
-from trafjax.rl.trainer import Trainer
+from trafjax.rl.trainer import Trainer, with_memory
 
 TARGET_CHUNKS = 25  # about this many progress / log / checkpoint points per run
 
@@ -100,19 +100,20 @@ def make_evaluator(run: Run):
         return None
 
     def episode(state, key):
-        act = run.trainer.policy(state)
+        policy = with_memory(run.trainer.policy(state))
         k_reset, k_run = jax.random.split(key)
         obs, env_state = env.reset(k_reset, params)
 
         def body(carry, k):
-            obs, env_state, ret, alive = carry
-            obs, env_state, reward, terminated, truncated, _ = env.step(k, env_state, act(obs),
+            obs, env_state, memory, ret, alive = carry
+            action, memory = policy.step(memory, obs)
+            obs, env_state, reward, terminated, truncated, _ = env.step(k, env_state, action,
                                                                         params)
             ret = ret + jnp.where(alive, reward, 0.0)
-            return (obs, env_state, ret, alive & ~(terminated | truncated)), None
+            return (obs, env_state, memory, ret, alive & ~(terminated | truncated)), None
 
-        init = (obs, env_state, jnp.zeros(()), jnp.ones((), bool))
-        (_, _, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
+        init = (obs, env_state, policy.init(obs), jnp.zeros(()), jnp.ones((), bool))
+        (*_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
         return ret
 
     return jax.jit(jax.vmap(episode, in_axes=(0, None)))

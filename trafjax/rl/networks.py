@@ -16,6 +16,34 @@ import numpy as np
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "elu": nn.elu}
 
 
+def orthogonal(scale: float = 1.0):
+    """Orthogonal kernel initializer (Saxe et al. 2014), the distribution of flax's
+    ``nn.initializers.orthogonal`` for 2-D kernels, from the same Gaussian draw.
+
+    The orthonormal factor comes from Gram-Schmidt applied twice per column (plain JAX ops), not
+    LAPACK's QR: several QR custom calls in one compiled program (the two levels of a hierarchy
+    and their twin critics) deadlocked XLA's CPU runtime with jax 0.10. Kernel (n_in, n_out);
+    the longer side gets orthonormal vectors.
+    """
+
+    def init(key, shape, dtype=jnp.float32):
+        rows, cols = shape
+        tall = rows >= cols
+        a = jax.random.normal(key, (rows, cols) if tall else (cols, rows), jnp.float32)
+
+        def column(j, q):
+            v = a[:, j]
+            done = q * (jnp.arange(q.shape[1]) < j)
+            for _ in range(2):  # re-orthogonalise once: classical GS loses orthogonality
+                v = v - done @ (done.T @ v)
+            return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+        q = jax.lax.fori_loop(0, a.shape[1], column, jnp.zeros_like(a))
+        return (scale * (q if tall else q.T)).astype(dtype)
+
+    return init
+
+
 class MLP(nn.Module):
     """Hidden layers of ``hidden`` units with ``activation``, then a linear layer of ``out``."""
 
@@ -28,8 +56,8 @@ class MLP(nn.Module):
     def __call__(self, x):
         act = ACTIVATIONS[self.activation]
         for h in self.hidden:
-            x = act(nn.Dense(h, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(x))
-        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+            x = act(nn.Dense(h, kernel_init=orthogonal(np.sqrt(2)))(x))
+        return nn.Dense(self.out, kernel_init=orthogonal(self.out_scale))(x)
 
 
 class GaussianPolicy(nn.Module):

@@ -218,7 +218,7 @@ def _learner(state: TD3State) -> dict:
     return {k: getattr(state, k) for k in LEARNER_FIELDS}
 
 
-def _copy(tree):
+def copy_tree(tree):
     """Fresh buffers, so a donated state never aliases its inputs or another of its fields."""
     return jax.tree.map(lambda x: jnp.array(x, copy=True), tree)
 
@@ -251,10 +251,10 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
         actor_tx, critic_tx = optimizers(hparams)
         obs, env_state = venv.reset(k_env, env_params)
         example = replay_item(obs0, act0, jnp.zeros(()), jnp.zeros((), bool), obs0)
-        return TD3State(actor, critic, _copy(actor), _copy(critic), actor_tx.init(actor),
+        return TD3State(actor, critic, copy_tree(actor), copy_tree(critic), actor_tx.init(actor),
                         critic_tx.init(critic), replay.init(example, config.buffer_size),
                         RunningStats.create(obs_dim), env_state, obs, key,
-                        jnp.zeros((), jnp.int32), _copy(hparams))
+                        jnp.zeros((), jnp.int32), copy_tree(hparams))
 
     def critic_step(state: TD3State, _):
         """One critic update on a fresh batch; -> (state, (info, the batch's normalised obs))."""

@@ -6,7 +6,9 @@ An algorithm's ``make_train(config, env, env_params)`` returns a ``Trainer``:
   buffers, keys, counters) as one pytree;
 - ``iteration(state) -> (state, metrics)``: one collect + update iteration, pure and jittable;
   ``metrics`` is a dict of scalars (``env_steps`` and ``mean_return`` at least);
-- ``policy(state) -> act(obs) -> action``: the deterministic policy of a state, for evaluation.
+- ``policy(state) -> act(obs) -> action``: the deterministic policy of a state, for evaluation;
+  a policy with memory (a manager holding its goal for k steps) returns a ``PolicyWithMemory``
+  instead, and evaluators step any policy through ``with_memory``.
 
 ``trainer(key)`` is the pure ``train(key)`` of DESIGN.md: ``init`` then ``num_iterations``
 iterations in one ``lax.scan``. ``jax.vmap(trainer, axis_name=SYNC_AXIS)(keys)`` runs seeds;
@@ -60,6 +62,22 @@ class Trainer:
     def run(self, state, num_iterations: int):
         """``num_iterations`` iterations in one ``lax.scan``."""
         return jax.lax.scan(lambda s, _: self.iteration(s), state, None, length=num_iterations)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PolicyWithMemory:
+    """A deterministic policy that carries memory between steps: ``carry = init(obs)`` at the
+    first observation of an episode, then ``action, carry = step(carry, obs)`` every step."""
+
+    init: Callable[[Any], Any]
+    step: Callable[[Any, Any], tuple[Any, Any]]
+
+
+def with_memory(policy) -> PolicyWithMemory:
+    """Any policy as a ``PolicyWithMemory``: a plain ``act(obs)`` gets an empty carry."""
+    if isinstance(policy, PolicyWithMemory):
+        return policy
+    return PolicyWithMemory(lambda obs: (), lambda carry, obs: (policy(obs), carry))
 
 
 class RolloutBudget:

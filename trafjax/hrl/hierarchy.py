@@ -1,0 +1,535 @@
+"""A two-level goal-conditioned hierarchy (thesis Ch. 4) trained as one compiled loop: HRL, CHER
+(fixed or dynamic lambda), HIRO and HAC.
+
+``make_train(HierarchyConfig(variant="cher"), env, env_params)`` returns a ``Trainer`` like every
+flat learner, so the runner, CLI, checkpoints and plots are shared. The env must expose
+``goal_indices`` (static: the observation entries a goal covers) and ``goal_space(params)`` (the
+``Box`` of a manager action, in goal units).
+
+Structure. Every ``meta_period`` (k) steps the manager picks a goal g from the observation; the
+worker acts every step on [obs, goal] (``worker_input``). Goals are absolute (the worker holds g)
+or relative (the worker's goal follows h(s, g, s') = s + g - s'). The worker is rewarded by
+``goals.worker_reward_absolute`` / ``worker_reward_relative``; the manager by the sum of the k env
+rewards (times ``manager_reward_scale``). Both levels are TD3 learners built from the module-level
+pieces of ``trafjax.rl.td3`` (targets, critic and actor steps, Polyak); actions and goals are in
+[-1, 1] inside each learner and scaled to the env's action box and the goal box when used.
+
+Hierarchical replay. One buffer of whole meta-periods (``period_item``): the k + 1 observations,
+the k worker actions, env rewards and terminations, the manager's goal (in [-1, 1]) and how many
+steps belong to the period. When an episode ends inside a period, the remaining steps (which run
+in the next episode under a stale goal) are not valid: the worker never samples them and the
+manager's transition ends at the episode's end. Worker transitions (s_j, g_j, a_j, r_j, s_{j+1},
+g_{j+1}) are rebuilt from a sampled period and step at sampling time, so HAC's hindsight goals and
+the worker rewards on them need no second buffer.
+
+Variants (``variant``):
+
+- ``hrl``: each level ascends its own critic (manager actor loss -Q_m(s, pi_m(s)));
+- ``cher``: the manager's actor loss adds -lambda [r_w(s_t, g_t, s_{t+1}) + Q_w(s_t, g_t, a_t)]
+  differentiated through g_t = goal transition of pi_m(s_0) (``trafjax.hrl.cher``), with lambda
+  fixed (``cooperative_gain``) or, with ``dynamic_lambda``, exp(log-lambda) trained by Adam on
+  lambda (r_w + Q_w - delta);
+- ``hiro``: the manager's goals are relabelled at sampling time to the candidate under which the
+  current worker most likely took the stored actions (``goals.hiro_relabel``);
+- ``hac``: with probability 1 - ``subgoal_testing_rate`` a sampled period is relabelled in
+  hindsight (the worker's goals become the achieved ones and the manager's action the achieved
+  goal); otherwise the original transition is kept.
+
+Update schedule (thesis Ch. 4.10, per step of the env batch): worker critic every step and actor
+every ``policy_delay`` steps; manager critic every ``manager_critic_period`` steps (one meta-period)
+and actor every ``manager_actor_period``. A *unit* of ``manager_actor_period`` steps is collected,
+then its updates run; before ``random_steps`` env steps are stored, both levels act uniformly at
+random and nothing trains.
+
+Metrics per iteration: ``env_steps``, ``mean_return`` (env episodes ended in it), the worker's
+and manager's ``*_critic_loss``, ``*_q_mean`` and ``*_actor_loss``, ``worker_value`` (mean
+r_w + Q_w at the manager's current goals, what dynamic lambda compares with delta), ``lambda``,
+``worker_reward`` (mean worker reward of the steps collected) and ``goal_error`` (mean absolute
+difference, per goal entry, between the target the goal pointed at and the state reached at each
+step: for the traffic tasks the |assigned speed - achieved AV speed| of thesis Fig. 4.6).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from trafjax.envs.base import any_across_replicas
+from trafjax.hrl import cher, goals
+from trafjax.rl import networks as nets
+from trafjax.rl import replay, td3
+from trafjax.rl.rollout import Transition, mean_episode_return, training_env
+from trafjax.rl.trainer import PolicyWithMemory, Trainer, check_config_type, hyperparameters
+
+Variant = Literal["hrl", "cher", "hiro", "hac"]
+VARIANTS = ("hrl", "cher", "hiro", "hac")
+
+
+@dataclasses.dataclass(frozen=True)
+class HierarchyConfig:
+    """Settings of the hierarchy; defaults are the thesis's (parameters.md, "TD3 as used for CHER"
+    and "Hierarchy"). Floats are traced hyperparameters; the rest is static."""
+
+    variant: Variant = "hrl"
+    total_steps: int = 1_000_000  # env steps over all envs (rounded down to whole iterations)
+    num_envs: int = 1
+    steps_per_iter: int = 1_000  # steps of each env per iteration
+    meta_period: int = 10  # k: env steps per manager decision
+    relative_goals: bool = False  # h(s, g, s') = s + g - s' (ant); absolute for traffic
+    random_steps: int = 10_000  # env steps (all envs) of uniform random goals and actions first
+    buffer_size: int = 200_000  # worker steps; the buffer holds buffer_size // meta_period periods
+    batch_size: int = 128
+    gamma: float = 0.99  # per env step for the worker, per meta-period for the manager
+    tau: float = 5e-3
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    policy_delay: int = 2  # worker critic updates per worker actor update
+    manager_critic_period: int = 10  # env steps per manager critic update
+    manager_actor_period: int = 20  # env steps per manager actor update
+    target_noise: float = 0.2  # in half-ranges of the action (goal) box, both levels
+    target_noise_clip: float = 0.5
+    exploration_noise: float = 0.1
+    manager_reward_scale: float = 1.0  # Ant Gather 10, Ant Maze / Four Rooms 0.1, traffic 1
+    cooperative_gain: float = 0.01  # CHER's fixed lambda
+    dynamic_lambda: bool = False  # CHER: train log-lambda towards worker value ``delta``
+    delta: float = 0.0  # target of r_w + Q_w for dynamic lambda
+    lambda_lr: float = 3e-4
+    subgoal_testing_rate: float = 0.3  # HAC: probability of keeping the original transition
+    hiro_candidates: int = 10
+    huber: bool = True
+    actor_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    activation: str = "relu"
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.dynamic_lambda and self.variant != "cher":
+            raise ValueError("dynamic_lambda needs variant = 'cher'")
+        for name in ("num_envs", "steps_per_iter", "meta_period", "batch_size", "policy_delay",
+                     "manager_critic_period", "manager_actor_period", "buffer_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.hiro_candidates < 2:
+            raise ValueError("hiro_candidates must be at least 2 (original and achieved goal)")
+        unit = self.manager_actor_period
+        for name in ("meta_period", "manager_critic_period", "policy_delay"):
+            if unit % getattr(self, name):
+                raise ValueError(f"manager_actor_period ({unit}) must be a multiple of {name} "
+                                 f"({getattr(self, name)})")
+        if self.steps_per_iter % unit:
+            raise ValueError(f"steps_per_iter ({self.steps_per_iter}) must be a multiple of "
+                             f"manager_actor_period ({unit})")
+        if self.capacity < self.num_envs * unit // self.meta_period:
+            raise ValueError("buffer_size is smaller than one unit of collected meta-periods")
+
+    @property
+    def capacity(self) -> int:
+        """Meta-periods the buffer holds."""
+        return self.buffer_size // self.meta_period
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.steps_per_iter
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_steps // self.steps_per_iteration)
+
+
+@struct.dataclass
+class Level:
+    """One TD3 learner of the hierarchy (twin critics stacked on a leading axis of 2)."""
+
+    actor: dict
+    critic: dict
+    target_actor: dict
+    target_critic: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+
+
+@struct.dataclass
+class HierarchyState:
+    manager: Level
+    worker: Level
+    log_lambda: jnp.ndarray  # () CHER's log-lambda (constant unless dynamic_lambda)
+    lambda_opt: optax.OptState
+    buffer: replay.ReplayBuffer  # items: see ``period_item``
+    env_state: object
+    obs: jnp.ndarray  # (num_envs, obs_dim)
+    key: jnp.ndarray
+    env_steps: jnp.ndarray  # () int32, env steps so far over all envs
+    hparams: dict
+
+
+def worker_input(obs, goal):
+    """What the worker sees: [obs, goal] (..., obs_dim + goal_dim)."""
+    return jnp.concatenate([obs, goal], axis=-1)
+
+
+def period_item(observations, actions, rewards, terminated, valid, goal) -> dict:
+    """One stored meta-period. ``observations`` (k + 1, obs_dim) s_0 .. s_k, where steps past
+    an episode's end repeat its last observation; ``actions`` (k, act_dim) worker actions in
+    [-1, 1]; ``rewards`` and ``terminated`` (k,) env values; ``valid`` (k,) bool, a prefix of
+    True (the steps of the episode the period started in); ``goal`` (goal_dim,) the manager's
+    action in [-1, 1]."""
+    valid_f = valid.astype(jnp.float32)
+    return {"obs": observations, "action": actions,
+            "terminated": (terminated & valid).astype(jnp.float32),
+            "manager_reward": jnp.sum(rewards * valid_f),
+            "manager_terminated": jnp.any(terminated & valid).astype(jnp.float32),
+            "num_valid": jnp.sum(valid.astype(jnp.int32)), "goal": goal}
+
+
+def period_observations(obs, next_obs, valid):
+    """s_0 .. s_k of a period from the k steps' ``obs`` and ``next_obs`` (k, obs_dim) (the final
+    obs of an episode, before any reset) and ``valid`` (k,): positions past the last valid step
+    repeat that step's next obs. -> (k + 1, obs_dim)."""
+    num_valid = jnp.sum(valid.astype(jnp.int32))
+    last = next_obs[num_valid - 1]
+    seq = jnp.concatenate([obs[:1], next_obs], axis=0)
+    keep = jnp.arange(seq.shape[0]) <= num_valid
+    return jnp.where(keep[:, None], seq, last)
+
+
+def sample_steps(key, num_valid):
+    """One uniform valid step index per period, (B,) int32 in [0, num_valid)."""
+    u = jax.random.uniform(key, num_valid.shape)
+    return jnp.minimum((u * num_valid).astype(jnp.int32), num_valid - 1)
+
+
+def take_step(x, j):
+    """x (B, T, ...) at per-row step ``j`` (B,) -> (B, ...)."""
+    return jnp.take_along_axis(x, j.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)[:, 0]
+
+
+def unscale(x, low, high):
+    """Inverse of ``nets.scale_action``: [low, high] -> [-1, 1] (clipped)."""
+    return jnp.clip(2.0 * (x - low) / (high - low) - 1.0, -1.0, 1.0)
+
+
+def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
+    """The hierarchy of ``config.variant`` on ``env`` (with ``goal_indices`` and ``goal_space``),
+    stepped as ``training_env(env, config.num_envs)``; -> a ``Trainer`` over ``HierarchyState``."""
+    check_config_type(config, HierarchyConfig)
+    if not hasattr(env, "goal_indices") or not hasattr(env, "goal_space"):
+        raise TypeError(f"{type(env).__name__} has no goal_indices / goal_space: the hierarchy "
+                        "needs a goal-conditioned env such as ring-hrl-v0")
+    venv = training_env(env, config.num_envs)
+    idx = tuple(env.goal_indices)
+    act_space, goal_space = env.action_space(env_params), env.goal_space(env_params)
+    act_low = np.asarray(act_space.low, np.float32) * np.ones(act_space.shape, np.float32)
+    act_high = np.asarray(act_space.high, np.float32) * np.ones(act_space.shape, np.float32)
+    g_low = np.asarray(goal_space.low, np.float32) * np.ones(goal_space.shape, np.float32)
+    g_high = np.asarray(goal_space.high, np.float32) * np.ones(goal_space.shape, np.float32)
+    act_dim, goal_dim = act_space.shape[0], goal_space.shape[0]
+    obs_dim = env.observation_space(env_params).shape[0]
+    if len(idx) != goal_dim:
+        raise ValueError(f"goal_indices has {len(idx)} entries but the goal space {goal_dim}")
+    k, relative, variant = config.meta_period, config.relative_goals, config.variant
+    actor_net = nets.DeterministicPolicy(config.actor_hidden, act_dim, config.activation)
+    goal_net = nets.DeterministicPolicy(config.actor_hidden, goal_dim, config.activation)
+    critic_net = nets.QNet(config.critic_hidden, config.activation)
+    critic_fn = lambda p, o, a: td3.twin_q(critic_net, p, o, a)  # noqa: E731
+    periods_per_unit = config.manager_actor_period // k
+
+    def to_goal(raw):
+        return nets.scale_action(raw, g_low, g_high)
+
+    def worker_reward(obs, goal, next_obs):
+        if relative:
+            return goals.worker_reward_relative(obs, goal, next_obs, idx)
+        return goals.worker_reward_absolute(goal, next_obs, idx)
+
+    def next_goal(obs, goal, next_obs):
+        return goals.relative_goal_transition(obs, goal, next_obs, idx) if relative else goal
+
+    def goal_target(meta_obs, goal):
+        """The absolute target a goal set at ``meta_obs`` points at."""
+        return goals.goal_part(meta_obs, idx) + goal if relative else goal
+
+    def optimizers(hp):
+        return optax.adam(hp["actor_lr"]), optax.adam(hp["critic_lr"])
+
+    def init_level(key, net, in_dim, out_dim, hp):
+        k_actor, k_critic = jax.random.split(key)
+        x0, a0 = jnp.zeros((in_dim,)), jnp.zeros((out_dim,))
+        actor = net.init(k_actor, x0)
+        critic = jax.vmap(critic_net.init, in_axes=(0, None, None))(
+            jax.random.split(k_critic, td3.NUM_CRITICS), x0, a0)
+        actor_tx, critic_tx = optimizers(hp)
+        return Level(actor, critic, td3.copy_tree(actor), td3.copy_tree(critic),
+                     actor_tx.init(actor), critic_tx.init(critic))
+
+    def init(key, hparams):
+        k_manager, k_worker, k_env, key = jax.random.split(key, 4)
+        manager = init_level(k_manager, goal_net, obs_dim, goal_dim, hparams)
+        worker = init_level(k_worker, actor_net, obs_dim + goal_dim, act_dim, hparams)
+        log_lambda = jnp.log(jnp.asarray(hparams["cooperative_gain"], jnp.float32))
+        if config.dynamic_lambda:
+            log_lambda = jnp.full((), cher.INITIAL_LOG_LAMBDA, jnp.float32)
+        obs, env_state = venv.reset(k_env, env_params)
+        example = period_item(jnp.zeros((k + 1, obs_dim)), jnp.zeros((k, act_dim)),
+                              jnp.zeros((k,)), jnp.zeros((k,), bool), jnp.ones((k,), bool),
+                              jnp.zeros((goal_dim,)))
+        return HierarchyState(manager, worker, log_lambda,
+                              optax.adam(hparams["lambda_lr"]).init(log_lambda),
+                              replay.init(example, config.capacity), env_state, obs, key,
+                              jnp.zeros((), jnp.int32), td3.copy_tree(hparams))
+
+    # --- acting --------------------------------------------------------------------------------
+
+    def explore(key, mean, uniform, hp):
+        k_noise, k_uniform = jax.random.split(key)
+        noisy = jnp.clip(mean + hp["exploration_noise"] * jax.random.normal(k_noise, mean.shape),
+                         -1.0, 1.0)
+        random = jax.random.uniform(k_uniform, mean.shape, minval=-1.0, maxval=1.0)
+        return jnp.where(uniform, random, noisy)
+
+    def meta_period(state: HierarchyState, carry, _):
+        """One meta-period of every env: a goal, then k worker steps. -> (carry, (period items
+        (num_envs, ...), Transition (k, num_envs), worker rewards and goal errors (k, num_envs)
+        with validity))."""
+        env_state, obs, key = carry
+        hp, uniform = state.hparams, state.env_steps < config.random_steps
+        key, k_goal = jax.random.split(key)
+        raw_goal = explore(k_goal, goal_net.apply(state.manager.actor, obs), uniform, hp)
+        meta_obs, goal0 = obs, to_goal(raw_goal)
+
+        def worker_step(c, _):
+            env_state, obs, goal, alive, key = c
+            key, k_act, k_env = jax.random.split(key, 3)
+            raw = explore(k_act, actor_net.apply(state.worker.actor, worker_input(obs, goal)),
+                          uniform, hp)
+            nobs, env_state, reward, term, trunc, info = venv.step(
+                k_env, env_state, nets.scale_action(raw, act_low, act_high), env_params)
+            final = info["final_obs"]
+            tr = Transition(obs, raw, reward, term, trunc, final, None,
+                            info["returned_episode_return"], info["returned_episode"])
+            error = jnp.mean(jnp.abs(goal_target(meta_obs, goal0) - goals.goal_part(final, idx)),
+                             -1)
+            step = {"r_w": worker_reward(obs, goal, final), "goal_error": error, "valid": alive}
+            return (env_state, nobs, next_goal(obs, goal, final), alive & ~(term | trunc),
+                    key), (tr, step)
+
+        alive = jnp.ones((config.num_envs,), bool)
+        (env_state, obs, _, _, key), (tr, step) = jax.lax.scan(
+            worker_step, (env_state, obs, goal0, alive, key), None, length=k)
+        swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (k, N, ...) -> (N, k, ...)
+        observations = jax.vmap(period_observations)(swap(tr.obs), swap(tr.next_obs),
+                                                     swap(step["valid"]))
+        items = jax.vmap(period_item)(observations, swap(tr.action), swap(tr.reward),
+                                      swap(tr.terminated), swap(step["valid"]), raw_goal)
+        return (env_state, obs, key), (items, tr, step)
+
+    # --- sampling ------------------------------------------------------------------------------
+
+    def worker_batch(state: HierarchyState, key):
+        """Worker transitions rebuilt from sampled periods (HAC: hindsight goals)."""
+        k_periods, k_step, k_hindsight = jax.random.split(key, 3)
+        p = replay.sample(state.buffer, k_periods, config.batch_size)
+        j = sample_steps(k_step, p["num_valid"])
+        held = jax.vmap(lambda o, g: goals.goal_sequence(o, g, idx, relative))(
+            p["obs"], to_goal(p["goal"]))
+        if variant == "hac":
+            hindsight = jax.vmap(lambda o: goals.hindsight_goals(o, idx, relative))(p["obs"])
+            relabel = jax.random.uniform(k_hindsight, (config.batch_size,)) >= state.hparams[
+                "subgoal_testing_rate"]
+            held = jnp.where(relabel[:, None, None], hindsight, held)
+        obs, next_obs = take_step(p["obs"], j), take_step(p["obs"], j + 1)
+        goal = take_step(held, j)
+        return {"obs": worker_input(obs, goal), "action": take_step(p["action"], j),
+                "reward": worker_reward(obs, goal, next_obs),
+                "terminated": take_step(p["terminated"], j),
+                "next_obs": worker_input(next_obs, next_goal(obs, goal, next_obs))}
+
+    def worker_policy_of(worker: Level):
+        return lambda o, g: actor_net.apply(worker.actor, worker_input(o, g))
+
+    def manager_batch(state: HierarchyState, key):
+        """Manager transitions of sampled periods (HIRO / HAC relabel the goal), and one valid
+        worker step per period for CHER's cooperative term."""
+        k_periods, k_step, k_relabel = jax.random.split(key, 3)
+        p = replay.sample(state.buffer, k_periods, config.batch_size)
+        raw_goal = p["goal"]
+        if variant == "hiro":
+            mask = jnp.arange(k)[None] < p["num_valid"][:, None]
+            relabelled = jax.vmap(lambda kk, o, a, g, m: goals.hiro_relabel(
+                kk, worker_policy_of(state.worker), o, a, g, idx, g_low, g_high, 1.0,
+                config.hiro_candidates, relative, m))(
+                jax.random.split(k_relabel, config.batch_size), p["obs"], p["action"],
+                to_goal(raw_goal), mask)
+            raw_goal = unscale(relabelled, g_low, g_high)
+        elif variant == "hac":
+            achieved = jax.vmap(lambda o: goals.achieved_goal(o, idx, relative))(p["obs"])
+            relabel = jax.random.uniform(k_relabel, (config.batch_size,)) >= state.hparams[
+                "subgoal_testing_rate"]
+            raw_goal = jnp.where(relabel[:, None], unscale(achieved, g_low, g_high), raw_goal)
+        j = sample_steps(k_step, p["num_valid"])
+        meta_obs = p["obs"][:, 0]
+        transitions = {"obs": meta_obs, "action": raw_goal, "reward": p["manager_reward"],
+                       "terminated": p["manager_terminated"], "next_obs": p["obs"][:, -1]}
+        worker_step = {"meta_obs": meta_obs, "obs": take_step(p["obs"], j),
+                       "next_obs": take_step(p["obs"], j + 1),
+                       "action": take_step(p["action"], j)}
+        return transitions, worker_step
+
+    # --- learning ------------------------------------------------------------------------------
+
+    def critic_update(level: Level, net, batch, key, reward_scale, hp):
+        target = td3.td3_targets(
+            key, lambda o: net.apply(level.target_actor, o),
+            lambda o, a: critic_fn(level.target_critic, o, a), batch["next_obs"],
+            batch["reward"] * reward_scale, batch["terminated"], hp["gamma"], hp["target_noise"],
+            hp["target_noise_clip"])
+        critic, critic_opt, info = td3.update_critic(level.critic, level.critic_opt,
+                                                     optimizers(hp)[1], critic_fn, batch["obs"],
+                                                     batch["action"], target, config.huber)
+        return level.replace(critic=critic, critic_opt=critic_opt), info
+
+    def soft_update(level: Level, actor, actor_opt, tau):
+        return level.replace(actor=actor, actor_opt=actor_opt,
+                             target_actor=td3.polyak(level.target_actor, actor, tau),
+                             target_critic=td3.polyak(level.target_critic, level.critic, tau))
+
+    def worker_group(state: HierarchyState, _):
+        """``policy_delay`` worker critic updates, then one actor and target update."""
+        hp = state.hparams
+
+        def critic_step(s, _):
+            key, k_batch, k_noise = jax.random.split(s.key, 3)
+            batch = worker_batch(s, k_batch)
+            worker, info = critic_update(s.worker, actor_net, batch, k_noise, 1.0, hp)
+            return s.replace(worker=worker, key=key), (info, batch["obs"])
+
+        state, (info, obs) = jax.lax.scan(critic_step, state, None, length=config.policy_delay)
+        w = state.worker
+        q1 = td3.first_critic(w.critic)
+        actor, actor_opt, actor_info = td3.update_actor(
+            w.actor, w.actor_opt, optimizers(hp)[0], actor_net.apply,
+            lambda o, a: critic_net.apply(q1, o, a), obs[-1])
+        state = state.replace(worker=soft_update(w, actor, actor_opt, hp["tau"]))
+        return state, {"worker_" + name: v for name, v in {**info, **actor_info}.items()}
+
+    def manager_update(state: HierarchyState):
+        """The manager's critic updates of one unit, then its actor (CHER: cooperative) update,
+        its targets and (dynamic lambda) log-lambda."""
+        hp = state.hparams
+
+        def critic_step(s, _):
+            key, k_batch, k_noise = jax.random.split(s.key, 3)
+            batch, worker_step = manager_batch(s, k_batch)
+            manager, info = critic_update(s.manager, goal_net, batch, k_noise,
+                                          hp["manager_reward_scale"], hp)
+            return s.replace(manager=manager, key=key), (info, batch["obs"], worker_step)
+
+        state, (info, obs, worker_step) = jax.lax.scan(
+            critic_step, state, None,
+            length=config.manager_actor_period // config.manager_critic_period)
+        m, w = state.manager, state.worker
+        batch = jax.tree.map(lambda x: x[-1], worker_step)
+        q1_m, q1_w = td3.first_critic(m.critic), td3.first_critic(w.critic)
+        manager_q = lambda o, g: critic_net.apply(q1_m, o, unscale(g, g_low, g_high))  # noqa: E731
+        worker_q = lambda o, g, a: critic_net.apply(q1_w, worker_input(o, g), a)  # noqa: E731
+        policy = lambda params, o: to_goal(goal_net.apply(params, o))  # noqa: E731
+        if variant == "cher":
+            lam = jnp.exp(state.log_lambda)
+            actor, actor_opt, loss, _ = td3.gradient_step(
+                lambda p: (cher.manager_actor_loss(p, policy, manager_q, worker_q, batch, lam,
+                                                   idx, relative), None),
+                m.actor, m.actor_opt, optimizers(hp)[0])
+            actor_info = {"actor_loss": loss}
+        else:
+            actor, actor_opt, actor_info = td3.update_actor(
+                m.actor, m.actor_opt, optimizers(hp)[0], goal_net.apply,
+                lambda o, a: critic_net.apply(q1_m, o, a), obs[-1])
+        value = cher.cooperative_term(policy(actor, batch["meta_obs"]), batch, worker_q, idx,
+                                      relative)
+        log_lambda, lambda_opt = state.log_lambda, state.lambda_opt
+        if config.dynamic_lambda:
+            log_lambda, lambda_opt = cher.update_log_lambda(
+                log_lambda, lambda_opt, value, hp["delta"], optax.adam(hp["lambda_lr"]))
+        state = state.replace(manager=soft_update(m, actor, actor_opt, hp["tau"]),
+                              log_lambda=log_lambda, lambda_opt=lambda_opt)
+        info = {"manager_" + name: jnp.mean(v) for name, v in {**info, **actor_info}.items()}
+        lam = jnp.exp(log_lambda) if variant == "cher" else jnp.zeros(())
+        return state, {**info, "worker_value": jnp.mean(value), "lambda": lam}
+
+    def learn_unit(state: HierarchyState):
+        state, worker_info = jax.lax.scan(
+            worker_group, state, None, length=config.manager_actor_period // config.policy_delay)
+        state, manager_info = manager_update(state)
+        return state, {**{n: jnp.mean(v) for n, v in worker_info.items()}, **manager_info}
+
+    LEARNED = ("manager", "worker", "log_lambda", "lambda_opt", "key")
+
+    def learned(state):
+        return {f: getattr(state, f) for f in LEARNED}
+
+    def unit(state: HierarchyState, _):
+        """Collect ``manager_actor_period`` steps of every env, store them, then update."""
+        (env_state, obs, key), (items, tr, step) = jax.lax.scan(
+            lambda c, x: meta_period(state, c, x), (state.env_state, state.obs, state.key), None,
+            length=periods_per_unit)
+        items = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), items)
+        state = state.replace(buffer=replay.add_batch(state.buffer, items), env_state=env_state,
+                              obs=obs, key=key,
+                              env_steps=state.env_steps + config.manager_actor_period
+                              * config.num_envs)
+
+        def learn(fields):
+            s, info = learn_unit(state.replace(**fields))
+            return learned(s), info
+
+        def wait(fields):
+            info = jax.eval_shape(learn, fields)[1]
+            return fields, jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), info)
+
+        started = ((state.env_steps >= config.random_steps)
+                   & (state.buffer.size >= config.batch_size))
+        fields, info = jax.lax.cond(any_across_replicas(started), learn, wait, learned(state))
+        valid = step["valid"].astype(jnp.float32)
+        collected = {"worker_reward": jnp.sum(step["r_w"] * valid) / jnp.sum(valid),
+                     "goal_error": jnp.sum(step["goal_error"] * valid) / jnp.sum(valid)}
+        return state.replace(**fields), (tr, {**info, **collected})
+
+    def iteration(state: HierarchyState):
+        state, (tr, info) = jax.lax.scan(unit, state, None,
+                                         length=config.steps_per_iter
+                                         // config.manager_actor_period)
+        metrics = {name: jnp.nanmean(v) for name, v in info.items()}  # NaN: no update yet
+        metrics["env_steps"] = state.env_steps
+        metrics["mean_return"] = mean_episode_return(tr)
+        return state, metrics
+
+    def policy(state: HierarchyState) -> PolicyWithMemory:
+        """The deterministic hierarchy: the manager's goal every k steps (carried by the goal
+        transition in between), the worker's action every step. Memory: (goal (goal_dim,), steps
+        since the goal was set, the observation it was set at)."""
+
+        def manager_goal(obs):
+            return to_goal(goal_net.apply(state.manager.actor, obs))
+
+        def init_memory(obs):
+            return manager_goal(obs), jnp.zeros((), jnp.int32), obs
+
+        def step(memory, obs):
+            goal, t, prev_obs = memory
+            held = next_goal(prev_obs, goal, obs)
+            goal = jnp.where(t % k == 0, manager_goal(obs), held)
+            action = nets.scale_action(actor_net.apply(state.worker.actor,
+                                                       worker_input(obs, goal)),
+                                       act_low, act_high)
+            return action, (goal, t + 1, obs)
+
+        return PolicyWithMemory(init_memory, step)
+
+    return Trainer(init, iteration, policy, config.num_iterations, config.steps_per_iteration,
+                   hyperparameters(config))
