@@ -13,10 +13,10 @@ Parts:
   ``lax.scan``, random torques), with the compile time of the first call: every task on the
   first sound pipeline of ``--pipelines`` (the default, ``mjx``); ``ant-maze-v0`` on the
   other sound pipelines at the batch sizes up to 64 (the physics is the same in every task, and
-  ``generalized`` runs about 200 env steps/s); and every task at the largest batch split over
-  the machine's cores as XLA host devices (``x2 dev``; this script sets
-  ``XLA_FLAGS=--xla_force_host_platform_device_count=2``). Each rate is the best of 3 timed
-  calls.
+  ``generalized`` runs about 200 env steps/s); and every task at the largest batch up to 256
+  split over the machine's cores as XLA host devices (``x2 dev``; this script sets
+  ``XLA_FLAGS=--xla_force_host_platform_device_count=2``; at batch 1024 the 2-device program
+  hung on the 2-core development machine). Each rate is the best of 3 timed calls.
 - ``walls``: the cost of the analytic walls: the maze with an empty layout (no walls), the maze
   (6 boxes) and Four Rooms (14 boxes) timed in turn at one batch size (256 or the largest below).
 - ``mujoco``: one env stepped by MuJoCo C (``mj_step`` x 5 per env step in a Python loop, random
@@ -225,9 +225,10 @@ def main(argv=None) -> int:
                 rows.append(env_row(task, pipeline, batch, steps_for(batch)))
                 print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     devices = len(jax.devices())
-    if sound and devices > 1:  # the largest batch of every task split over the host devices
+    split = [b for b in batches if devices <= b <= 256]
+    if sound and devices > 1 and split:  # every task's batch split over the host devices
         for task in tasks:
-            batch = max(batches)
+            batch = max(split)
             rows.append(env_row(task, sound[0], batch, steps_for(batch), devices=devices))
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     walls = None
