@@ -9,6 +9,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from trafjax.envs.base import Box, Env
+from trafjax.rl.trainer import with_memory
 
 
 @struct.dataclass
@@ -82,3 +83,39 @@ def linear_policy_return(env, params, gain_x, gain_v, episodes=64, seed=0):
 
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     return float(jnp.mean(jax.vmap(episode)(keys)))
+
+
+@dataclasses.dataclass(frozen=True)
+class GoalPointMass(PointMass):
+    """PointMass with a goal space for the hierarchy: a goal is a desired position x in [-1, 1]
+    (absolute), so a manager that learns to ask for x = 0 and a worker that learns to reach the
+    goals it is given solve the task together."""
+
+    name: str = "goal-point-mass"
+
+    @property
+    def goal_indices(self) -> tuple[int, ...]:
+        return (0,)
+
+    def goal_space(self, params):
+        return Box(-1.0, 1.0, (1,))
+
+
+def policy_return(env, params, policy, key, episodes=64):
+    """Mean return over ``episodes`` episodes of a deterministic ``policy`` (``act(obs)`` or a
+    ``PolicyWithMemory``), the same reset keys for every policy given the same ``key``."""
+    policy = with_memory(policy)
+
+    def episode(k):
+        obs, state = env.reset(k, params)
+
+        def body(carry, _):
+            obs, state, memory, ret = carry
+            action, memory = policy.step(memory, obs)
+            obs, state, r, *_ = env.step(k, state, action, params)
+            return (obs, state, memory, ret + r), None
+
+        init = (obs, state, policy.init(obs), 0.0)
+        return jax.lax.scan(body, init, None, length=env.horizon)[0][3]
+
+    return jnp.mean(jax.vmap(episode)(jax.random.split(key, episodes)))

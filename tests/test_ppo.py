@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tasks import PointMass, linear_policy_return
+from tasks import PointMass, linear_policy_return, policy_return
 
 from trafjax.rl.ppo import PPOConfig, gae, make_train
 
@@ -41,30 +41,13 @@ SMALL = PPOConfig(total_steps=16 * 100 * 60, num_envs=16, num_steps=100, num_epo
                   init_log_std=-0.5, policy_hidden=(32, 32), value_hidden=(32, 32))
 
 
-def evaluate(trainer, state, env, params, episodes=64):
-    act = trainer.policy(state)
-
-    def episode(key):
-        obs, s = env.reset(key, params)
-
-        def body(carry, _):
-            obs, s, ret = carry
-            obs, s, r, *_ = env.step(key, s, act(obs), params)
-            return (obs, s, ret + r), None
-
-        (_, _, ret), _ = jax.lax.scan(body, (obs, s, 0.0), None, length=env.horizon)
-        return ret
-
-    return float(jnp.mean(jax.vmap(episode)(jax.random.split(jax.random.PRNGKey(99), episodes))))
-
-
 def test_ppo_learns_point_mass():
     env = PointMass()
     params = env.default_params()
     trainer = make_train(SMALL, env, params)
     state, metrics = jax.jit(trainer)(jax.random.PRNGKey(0))
     zero = linear_policy_return(env, params, 0.0, 0.0)
-    learned = evaluate(trainer, state, env, params)
+    learned = float(policy_return(env, params, trainer.policy(state), jax.random.PRNGKey(99)))
     assert np.isfinite(np.asarray(metrics["policy_loss"])).all()
     assert learned > -8.0, (learned, zero)  # zero action: about -26; a = -2x - 2v: about -1.9
 

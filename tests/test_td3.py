@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tasks import PointMass, linear_policy_return
+from tasks import PointMass, linear_policy_return, policy_return
 
 from trafjax.rl import replay, td3
 
@@ -83,22 +83,6 @@ def test_critic_loss_huber_and_squared():
     np.testing.assert_allclose(squared, 2 * (4.5 + 0.125) / 2)
 
 
-def evaluate(env, params, act, episodes=64):
-    """Mean return of the deterministic ``act`` on PointMass over ``episodes`` episodes."""
-
-    def episode(key):
-        obs, state = env.reset(key, params)
-
-        def body(carry, _):
-            obs, state, ret = carry
-            obs, state, r, *_ = env.step(key, state, act(obs), params)
-            return (obs, state, ret + r), None
-
-        return jax.lax.scan(body, (obs, state, 0.0), None, length=env.horizon)[0][2]
-
-    return jnp.mean(jax.vmap(episode)(jax.random.split(jax.random.key(123), episodes)))
-
-
 def test_td3_learns_point_mass():
     env = PointMass()
     params = env.default_params()
@@ -112,7 +96,7 @@ def test_td3_learns_point_mass():
     @jax.jit
     def train(key):
         state, metrics = trainer(key)
-        return metrics, evaluate(env, params, trainer.policy(state))
+        return metrics, policy_return(env, params, trainer.policy(state), jax.random.key(123))
 
     metrics, score = train(jax.random.key(0))
     assert set(metrics) >= {"env_steps", "mean_return", "critic_loss", "actor_loss", "q_mean"}

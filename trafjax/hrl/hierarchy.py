@@ -39,7 +39,7 @@ Update schedule (thesis Ch. 4.10, per step of the env batch): worker critic ever
 every ``policy_delay`` steps; manager critic every ``manager_critic_period`` steps (one meta-period)
 and actor every ``manager_actor_period``. A *unit* of ``manager_actor_period`` steps is collected,
 then its updates run; before ``random_steps`` env steps are stored, both levels act uniformly at
-random and nothing trains.
+random, and until then (and until ``batch_size`` meta-periods are stored) nothing trains.
 
 Metrics per iteration: ``env_steps``, ``mean_return`` (env episodes ended in it), the worker's
 and manager's ``*_critic_loss``, ``*_q_mean`` and ``*_actor_loss``, ``worker_value`` (mean
