@@ -239,6 +239,18 @@ def summary(run_dir: str | Path) -> dict:
     return out
 
 
+def final_metric(run_dir: str | Path, name: str) -> float:
+    """Mean over seeds of the last finite value of metric ``name`` (NaN if there is none)."""
+    with (Path(run_dir) / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows or name not in rows[0]:
+        return float("nan")
+    seeds = sorted({int(r["seed"]) for r in rows})
+    last = [nan_forward_fill([float(r[name]) for r in rows if int(r["seed"]) == s])[-1]
+            for s in seeds]
+    return float(np.nanmean(last)) if np.isfinite(last).any() else float("nan")
+
+
 def final_policy(run: Run, states, seed_index: int = 0):
     """The deterministic policy (obs -> action) of one seed of ``states``."""
     state = jax.tree.map(lambda x: x[seed_index], states)

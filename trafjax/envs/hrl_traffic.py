@@ -127,6 +127,7 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
     dt: float = 0.2
     reward_form: RewardForm = "n_mean_sq"
     noise_form: str = "sqrt_dt"
+    av_controller: str = "external"  # "human": the all-human baseline (actions are ignored)
     name: str = "ring-hrl-v0"
 
     def __post_init__(self):
@@ -142,7 +143,7 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
             dt=self.dt,
             noise=0.2,
             human={"a": 1.3, "b": 2.0},
-            av_controller="external",
+            av_controller=self.av_controller,
             noise_form=self.noise_form,
             pi_history_steps=1,
         )
@@ -259,6 +260,7 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
     horizon: int = 1500
     dt: float = 0.4
     noise_form: str = "sqrt_dt"
+    av_controller: str = "external"  # "human": the all-human baseline (actions are ignored)
     name: str = "highway-hrl-v0"
 
     def __post_init__(self):
@@ -276,7 +278,7 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
             dt=self.dt,
             noise=0.3,
             human={"a": 1.3, "b": 2.0},
-            av_controller="external",
+            av_controller=self.av_controller,
             noise_form=self.noise_form,
             pi_history_steps=1,
         )

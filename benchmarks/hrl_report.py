@@ -1,0 +1,205 @@
+"""Ch. 4 report on the traffic tasks: the hierarchy's variants and flat TD3 on ring-hrl-v0 and
+highway-hrl-v0 (thesis Fig. 4.5-4.7).
+
+    python benchmarks/hrl_report.py --runs runs/hrl [--episodes 2] [--figures docs/figures]
+
+Reads the run folders ``<runs>/<method>_<task>`` written by ``python -m trafjax.train --exp
+<method>_<task> --out <runs>/<method>_<task>`` (methods td3 (``td3_<task>_hrl``), hrl, hiro,
+hac, cher, cher_dyn; tasks ring, highway; missing ones are skipped). Every training seed's final
+deterministic policy drives ``--episodes`` evaluation episodes; the tables give the return, the
+mean speed of all vehicles (m/s), the throughput (veh/h past x = 0 on the ring, past the end of the
+control range x = 2300 m on the highway), collisions, and for the hierarchies the goal-tracking
+error (mean |assigned goal - achieved AV speed| over the controlled AVs, m/s). The all-human
+baseline (``av_controller="human"``) is evaluated the same way.
+
+Figures (in ``--figures``): ``hrl_learning_curves.png`` (training-episode returns, mean and
+min-max over seeds, one panel per task), ``hrl_goal_tracking.png`` (assigned goal and achieved
+AV speed along one evaluation episode, CHER against HRL), ``hrl_timespace_<task>.png`` (the
+all-human baseline next to the best method's seed-0 policy).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from trafjax import runner  # noqa: E402
+from trafjax.envs import make  # noqa: E402
+from trafjax.hrl import goals  # noqa: E402
+from trafjax.rl.trainer import PolicyWithMemory, with_memory  # noqa: E402
+from trafjax.sim import metrics, plot  # noqa: E402
+from trafjax.sim.step import Frame  # noqa: E402
+
+METHODS = {"td3": "TD3", "hrl": "HRL", "hiro": "HIRO", "hac": "HAC", "cher": "CHER",
+           "cher_dyn": "CHER (dynamic lambda)"}
+TASKS = {"ring": "ring-hrl-v0", "highway": "highway-hrl-v0"}
+
+
+def zero_policy(env, params):
+    """Zero actions (what the all-human baseline's ignored actions are)."""
+    zero = jnp.zeros(env.action_space(params).shape)
+    return lambda obs: zero
+
+
+def run_name(method: str, task: str) -> str:
+    return f"td3_{task}_hrl" if method == "td3" else f"{method}_{task}"
+
+
+def episode(env, params, policy, key):
+    """One episode; -> dict of per-step arrays: frames (Frame, leading axis horizon), reward,
+    goal (goal_dim,) held by a hierarchy (NaN for flat policies), achieved goal entries of the
+    next observation, whether the episode was still running, and the ring length (NaN off the
+    ring)."""
+    memory_policy = isinstance(policy, PolicyWithMemory)
+    policy = with_memory(policy)
+    idx = jnp.asarray(env.goal_indices)
+    k_reset, k_run = jax.random.split(key)
+    obs, state = env.reset(k_reset, params)
+
+    def body(carry, k):
+        obs, state, memory, alive = carry
+        action, memory = policy.step(memory, obs)
+        goal = memory[0] if memory_policy else jnp.full(idx.shape, jnp.nan)
+        obs, state, reward, terminated, truncated, _ = env.step(k, state, action, params)
+        out = {"frames": Frame.of(state.traffic), "reward": reward, "goal": goal,
+               "achieved": goals.goal_part(obs, idx), "alive": alive}
+        return (obs, state, memory, alive & ~(terminated | truncated)), out
+
+    init = (obs, state, policy.init(obs), jnp.ones((), bool))
+    _, out = jax.lax.scan(body, init, jax.random.split(k_run, env.horizon))
+    out["length"] = getattr(state, "length", jnp.nan)
+    return out
+
+
+def episode_numbers(env, params, out) -> dict:
+    frames, alive = out["frames"], out["alive"]
+    ring = not np.isnan(float(out["length"]))
+    x = 0.0 if ring else float(params.control_max)
+    dt = float(params.sim.dt)
+    ring_length = out["length"] if ring else None
+    if env.name.startswith("highway"):  # padded AV slots have zero speed and goal: drop them
+        present = np.asarray(out["achieved"]) > 0
+    else:
+        present = np.ones(np.shape(out["achieved"]), bool)
+    error = np.abs(np.asarray(out["goal"]) - np.asarray(out["achieved"]))
+    keep = present & np.asarray(alive)[:, None]
+    return {"return": float(jnp.sum(jnp.where(alive, out["reward"], 0.0))),
+            "mean_speed": float(metrics.mean_speed(frames.speed, frames.active)),
+            "throughput": float(metrics.throughput(frames.position, frames.active, x, dt,
+                                                   ring_length)),
+            "collisions": int(jnp.sum(frames.collided)),
+            "goal_error": float(np.mean(error[keep])) if keep.any() else float("nan")}
+
+
+def evaluate_policies(env, params, policies, keys) -> list[dict]:
+    rows = []
+    run = jax.jit(lambda p_index, key: episode(env, params, policies[p_index], key),
+                  static_argnums=0)
+    for i in range(len(policies)):
+        for key in keys:
+            rows.append(episode_numbers(env, params, jax.device_get(run(i, key))))
+    return rows
+
+
+def summarise(rows: list[dict]) -> dict:
+    return {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+
+
+def seed_policies(run, states):
+    return [runner.final_policy(run, states, s) for s in range(run.num_seeds)]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", type=Path, default=Path("runs/hrl"))
+    p.add_argument("--episodes", type=int, default=2)
+    p.add_argument("--figures", type=Path, default=Path("docs/figures"))
+    args = p.parse_args(argv)
+    args.figures.mkdir(parents=True, exist_ok=True)
+    curves, axes = plt.subplots(1, len(TASKS), figsize=(12, 4), dpi=120)
+    tracking, track_axes = plt.subplots(1, 2, figsize=(12, 3.6), dpi=120, sharey=True)
+    for t_index, (task, env_name) in enumerate(TASKS.items()):
+        keys = list(jax.random.split(jax.random.PRNGKey(2026), args.episodes))
+        print(f"\n### {env_name}\n")
+        print("| method | seeds | env steps | train wall (s) | eval return | mean speed (m/s) "
+              "| throughput (veh/h) | collisions | goal error (m/s) | final lambda |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        base_env, base_params = make(env_name, av_controller="human")
+        base = summarise(evaluate_policies(base_env, base_params,
+                                           [zero_policy(base_env, base_params)], keys))
+        print(f"| all human | - | - | - | {base['return']:.4g} | {base['mean_speed']:.2f} | "
+              f"{base['throughput']:.0f} | {base['collisions']:.1f} | - | - |")
+        best = None
+        for method, label in METHODS.items():
+            run_dir = args.runs / run_name(method, task)
+            if not (run_dir / "summary.json").is_file():
+                continue
+            run = runner.load_run(run_dir)
+            states = runner.restore_final_states(run, run_dir)
+            policies = seed_policies(run, states)
+            numbers = summarise(evaluate_policies(run.env, run.env_params, policies, keys))
+            info = runner.summary(run_dir)
+            final_lambda = runner.final_metric(run_dir, "lambda")
+            lam = "" if np.isnan(final_lambda) else f"{final_lambda:.3g}"
+            goal_error = "" if np.isnan(numbers["goal_error"]) else f"{numbers['goal_error']:.2f}"
+            print(f"| {label} | {run.num_seeds} | {info['env_steps']:.0f} | {info['wall_s']:.0f} "
+                  f"| {numbers['return']:.4g} | {numbers['mean_speed']:.2f} | "
+                  f"{numbers['throughput']:.0f} | {numbers['collisions']:.1f} | {goal_error} "
+                  f"| {lam} |")
+            runner.learning_curve(run_dir, ax=axes[t_index], label=label)
+            if best is None or numbers["return"] > best[1]:
+                best = (label, numbers["return"], run, policies[0])
+            if task == "ring" and method in ("hrl", "cher"):
+                out = jax.device_get(jax.jit(lambda k, pol=policies[0], r=run: episode(
+                    r.env, r.env_params, pol, k))(keys[0]))
+                time_s = np.arange(len(out["reward"])) * float(run.env_params.sim.dt)
+                ax = track_axes[0 if method == "hrl" else 1]
+                ax.plot(time_s, np.asarray(out["goal"])[:, 0], label="assigned goal")
+                ax.plot(time_s, np.asarray(out["achieved"])[:, 0], label="AV speed")
+                ax.set_title(f"{label} on {env_name}, seed 0")
+                ax.set_xlabel("time since control start (s)")
+                ax.legend()
+        axes[t_index].set_title(env_name)
+        if best is not None:
+            timespace_pair(base_env, base_params, best, args.figures / f"hrl_timespace_{task}.png")
+    track_axes[0].set_ylabel("speed (m/s)")
+    curves.tight_layout()
+    curves.savefig(args.figures / "hrl_learning_curves.png")
+    tracking.tight_layout()
+    tracking.savefig(args.figures / "hrl_goal_tracking.png")
+    return 0
+
+
+def timespace_pair(base_env, base_params, best, path: Path) -> None:
+    """All-human baseline next to the best method's policy (thesis Fig. 4.7)."""
+    label, _, run, policy = best
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), dpi=120, sharey=True)
+    key = jax.random.PRNGKey(7)
+    for ax, (env, params, pol, title) in zip(axes, [
+            (base_env, base_params, zero_policy(base_env, base_params), "all human"),
+            (run.env, run.env_params, policy, f"{label}, seed 0")], strict=True):
+        out = jax.device_get(jax.jit(lambda k, e=env, pa=params, po=pol: episode(
+            e, pa, po, k))(key))
+        frames = out["frames"]
+        ring = not np.isnan(float(out["length"]))
+        plot.time_space_diagram(np.asarray(frames.time), np.asarray(frames.position),
+                                np.asarray(frames.speed), np.asarray(frames.active),
+                                ring_length=float(out["length"]) if ring else None,
+                                max_speed=8.0 if ring else 30.0, title=f"{env.name}: {title}",
+                                ax=ax)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

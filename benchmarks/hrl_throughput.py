@@ -1,0 +1,84 @@
+"""Training throughput of the hierarchy on the traffic tasks, and where its time goes.
+
+    python benchmarks/hrl_throughput.py [--json] [--tasks ring,highway] [--seeds 1,3]
+
+Times compiled chunks of the runner's exact chunk function (vmapped over ``SYNC_AXIS``, state
+donated) at the thesis's schedule and network sizes ((256, 256) at both levels; worker critic
+every step, actor every 2; manager critic every 10, actor every 20), in the learning phase
+(``random_steps = 0``), compile time reported apart. Rows, per task:
+
+- ``collect only``: the same loop with learning never starting (``random_steps`` beyond the
+  chunk): env steps, both policies' forward passes and the buffer writes;
+- ``hrl``, ``cher``, ``hiro``, ``hac``: all updates included; minus ``collect only`` this is
+  the cost of the updates, and ``cher`` minus ``hrl`` the cost of CHER's cooperative term;
+- ``td3 (flat)``: flat TD3 on the same env, one (256, 256) update per step, for reference.
+
+The goal (issue 4) is at least 300 env steps/s for CHER on ring-hrl-v0 on 2 CPU cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import jax
+
+from trafjax import experiments, runner
+from trafjax.envs.base import SYNC_AXIS
+
+ITERATIONS = 2  # of 1000 steps per timed chunk
+
+
+def measure(task: str, label: str, seeds: int) -> dict:
+    if label == "td3 (flat)":
+        exp = experiments.load(f"td3_{task}_hrl", ["random_steps=0"])
+    else:
+        variant = "hrl" if label == "collect only" else label
+        random_steps = 10**9 if label == "collect only" else 0
+        exp = experiments.load(f"{variant}_{task}", [f"random_steps={random_steps}"])
+    run = runner.build(dataclasses.replace(exp, seeds=seeds))
+    trainer = run.trainer
+    chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, ITERATIONS), axis_name=SYNC_AXIS),
+                    donate_argnums=0)
+    states = run.init_states()
+    t0 = time.perf_counter()
+    states, m = chunk(states)
+    jax.block_until_ready(m)
+    t1 = time.perf_counter()
+    states, m = chunk(states)
+    jax.block_until_ready(m)
+    t2 = time.perf_counter()
+    steps = seeds * ITERATIONS * trainer.steps_per_iteration
+    return {"task": task, "method": label, "seeds": seeds, "env_steps": steps,
+            "compile_s": (t1 - t0) - (t2 - t1), "run_s": t2 - t1,
+            "env_steps_per_s": steps / (t2 - t1)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", default="ring,highway")
+    p.add_argument("--methods", default="collect only,hrl,cher,hiro,hac,td3 (flat)")
+    p.add_argument("--seeds", default="1,3", help="comma-separated numbers of vmapped seeds")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    rows = [measure(task, method, int(seeds)) for task in args.tasks.split(",")
+            for seeds in args.seeds.split(",") for method in args.methods.split(",")]
+    result = {"rows": rows, "device": str(jax.devices()[0])}
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"hierarchy training throughput ({result['device']}, {ITERATIONS} x 1000 steps timed)")
+    print(f"{'task':<8} {'method':<13} {'seeds':>5} {'compile s':>10} {'run s':>8} "
+          f"{'env steps/s':>12} {'ms / step':>10}")
+    for r in rows:
+        print(f"{r['task']:<8} {r['method']:<13} {r['seeds']:>5} {r['compile_s']:>10.1f} "
+              f"{r['run_s']:>8.2f} {r['env_steps_per_s']:>12.1f} "
+              f"{1e3 / r['env_steps_per_s']:>10.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
