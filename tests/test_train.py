@@ -87,6 +87,43 @@ def test_cli_run_folder(tiny, tmp_path, capsys):
     assert all(np.isfinite(r) for r in summary["final_eval_return"])
 
 
+HIERARCHY_HIGHWAY = """
+algorithm = "hierarchy"
+env = "highway-hrl-v0"
+seeds = 1
+[env_options]
+warmup_steps = 20
+horizon = 60
+num_slots = 40
+[config]
+variant = "cher"
+total_steps = 240
+steps_per_iter = 40
+random_steps = 80
+batch_size = 8
+buffer_size = 400
+actor_hidden = [8]
+critic_hidden = [8]
+"""
+
+
+def test_cli_hierarchy_run_folder_on_an_open_road(tmp_path, capsys):
+    """The hierarchy through the same CLI: its manager/worker metrics, the periodic evaluation of
+    the policy with memory, and an open-road time-space diagram."""
+    path = tmp_path / "tiny_highway.toml"
+    path.write_text(HIERARCHY_HIGHWAY)
+    out = tmp_path / "run"
+    assert train.main(["--exp", str(path), "--out", str(out), "--no-progress", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["env_steps"] == 240 and np.isfinite(summary["final_eval_return"]).all()
+    header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert {"goal_error", "worker_value", "lambda", "manager_actor_loss"} <= set(header)
+    assert (out / "timespace.png").is_file() and (out / "learning_curve.png").is_file()
+    assert experiments.load("cher_ring", ["variant=hiro"]).config.variant == "hiro"
+    with pytest.raises(experiments.ExperimentError, match="expected one of"):
+        experiments.load("cher_ring", ["variant=feudal"])
+
+
 def test_checkpoint_round_trip(tmp_path):
     tree = {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.PRNGKey(3),
             "step": jnp.int32(7)}
