@@ -15,7 +15,10 @@ Common to all three (numbers in ``reference/parameters.md``, "Ant tasks"):
   the range of a *relative* goal: +-10, +-10 m (x, y), +-0.5 m (z), +-1 for each quaternion
   entry, then +-0.5 rad (hips) and +-0.3 rad (ankles) alternating.
 - Walls act on the torso only (``trafjax.ant.walls.push_out`` after each env step, disc of
-  radius ``wall_radius``); see ``benchmarks/ant_throughput.py`` for what they cost.
+  radius ``wall_radius``), legs may overlap them. Measured by ``benchmarks/ant_throughput.py``
+  against the maze without walls on ``mjx``: no measurable cost (+0.0% time per step for the
+  maze's 6 boxes, -0.3% for Four Rooms' 14 at batch 256; +0.2% / +0.9% at batch 64), where
+  wall geoms colliding with every body made Brax up to 15x slower.
 
 Maze and Four Rooms (``AntNavigationEnv``): observation (31,) = qpos, qvel, goal (x, y) (m);
 reward ``-reward_scale * ||xy - goal||`` (0.1 per m); ``info["success"]`` = distance < 5 m (the
