@@ -9,11 +9,12 @@ same model by ``benchmarks/ant_throughput.py``:
   and 1 iteration, 16 of 64 random-torque rollouts of 5 s went NaN; with it off none did, and
   the torso heights match MuJoCo C's (mean 0.57 m both). The same model as the MuJoCo
   reference, and the fastest sound pipeline on CPU.
-- ``spring`` and ``positional``: maximal-coordinate impulse / position-based pipelines. Both blow
-  up or lose contact at 0.02 s, so they run 20 substeps of 0.005 s with Brax's ant constraint
-  constants (``trafjax.ant.model.MAXIMAL_CONSTANTS``).
-- ``generalized``: NaN within a few steps at 0.02 s; it runs 20 substeps of 0.005 s and is the
-  slowest.
+- ``spring`` and ``positional``: maximal-coordinate impulse / position-based pipelines, run as
+  Brax runs its ant on them: 20 substeps of 0.005 s with Brax's ant constraint constants
+  (``trafjax.ant.model.MAXIMAL_CONSTANTS``). Both stay finite but sag: under random torques the
+  torso rides 0.17-0.19 m lower than in MuJoCo C, so the benchmark counts them unsound.
+- ``generalized``: NaN within a few steps at 0.02 s; it runs 20 substeps of 0.005 s, is sound
+  there and about 80x slower than ``mjx`` (under 200 env steps/s).
 
 ``benchmarks/ant_throughput.py`` checks each against MuJoCo C (standing height, random-torque
 torso heights) and times them.
