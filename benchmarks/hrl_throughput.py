@@ -1,6 +1,10 @@
 """Training throughput of the hierarchy on the traffic tasks, and where its time goes.
 
     python benchmarks/hrl_throughput.py [--json] [--tasks ring,highway] [--seeds 1,3]
+    python benchmarks/hrl_throughput.py --tasks antgather,antmaze,antfourrooms --methods cher
+
+A task is the suffix of the shipped experiments ``<variant>_<task>`` (ring, highway, antgather,
+antmaze, antfourrooms); the flat baseline is ``td3_<task>_hrl`` or ``td3_<task>``.
 
 Times compiled chunks of the runner's exact chunk function (vmapped over ``SYNC_AXIS``, state
 donated) at the thesis's schedule and network sizes ((256, 256) at both levels; worker critic
@@ -33,7 +37,8 @@ ITERATIONS = 2  # of 1000 steps per timed chunk
 
 def measure(task: str, label: str, seeds: int) -> dict:
     if label == "td3 (flat)":
-        exp = experiments.load(f"td3_{task}_hrl", ["random_steps=0"])
+        flat = f"td3_{task}_hrl" if f"td3_{task}_hrl" in experiments.available() else f"td3_{task}"
+        exp = experiments.load(flat, ["random_steps=0"])
     else:
         variant = "hrl" if label == "collect only" else label
         random_steps = 10**9 if label == "collect only" else 0

@@ -126,13 +126,14 @@ def test_cli_hierarchy_run_folder_on_an_open_road(tmp_path, capsys):
 
 def test_checkpoint_round_trip(tmp_path):
     tree = {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.PRNGKey(3),
-            "step": jnp.int32(7)}
+            "step": jnp.int32(7), "empty": jnp.zeros((3, 0))}  # MJX states hold (n, 0) arrays
     ckpt = Checkpointer(tmp_path)
     ckpt.save(1, tree)
     ckpt.close()
     restored = Checkpointer(tmp_path).restore(jax.tree.map(jnp.zeros_like, tree))
     for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(restored), strict=True):
         np.testing.assert_array_equal(a, b)
+    assert restored["empty"].shape == (3, 0)
 
 
 def test_resume_ends_where_an_uninterrupted_run_ends(tiny, tmp_path):

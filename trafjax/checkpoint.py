@@ -6,7 +6,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
+
+
+def _is_empty(x) -> bool:
+    return np.size(x) == 0
+
+
+def _placeholders(tree):
+    """Zero-size arrays (e.g. MJX's actuator activations of a model without any) as 0-d
+    placeholders: orbax refuses to save zero-size arrays, and they hold nothing to restore."""
+    return jax.tree.map(lambda x: np.zeros((), np.asarray(x).dtype) if _is_empty(x) else x,
+                        tree)
 
 
 class Checkpointer:
@@ -18,7 +30,7 @@ class Checkpointer:
             self.path, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
 
     def save(self, step: int, tree) -> None:
-        self.manager.save(step, args=ocp.args.StandardSave(tree))
+        self.manager.save(step, args=ocp.args.StandardSave(_placeholders(tree)))
         self.manager.wait_until_finished()
 
     def latest_step(self) -> int | None:
@@ -29,8 +41,9 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {self.path}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-        return self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _placeholders(template))
+        restored = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        return jax.tree.map(lambda t, r: t if _is_empty(t) else r, template, restored)
 
     def close(self) -> None:
         self.manager.close()
