@@ -13,6 +13,10 @@ or relative (the worker's goal follows h(s, g, s') = s + g - s'). The worker is 
 rewards (times ``manager_reward_scale``). Both levels are TD3 learners built from the module-level
 pieces of ``trafjax.rl.td3`` (targets, critic and actor steps, Polyak); actions and goals are in
 [-1, 1] inside each learner and scaled to the env's action box and the goal box when used.
+Both levels see observations normalised by running statistics (``normalize_obs``: the traffic
+observations hold raw gaps up to 1e4 m, which saturate un-normalised actors), the worker sees its
+goal mapped linearly to [-1, 1]; the buffer keeps raw observations, on which all goal arithmetic
+(transitions, rewards, relabelling) works.
 
 Hierarchical replay. One buffer of whole meta-periods (``period_item``): the k + 1 observations,
 the k worker actions, env rewards and terminations, the manager's goal (in [-1, 1]) and how many
@@ -64,6 +68,7 @@ from trafjax.envs.base import any_across_replicas
 from trafjax.hrl import cher, goals
 from trafjax.rl import networks as nets
 from trafjax.rl import replay, td3
+from trafjax.rl.normalize import RunningStats
 from trafjax.rl.rollout import Transition, mean_episode_return, training_env
 from trafjax.rl.trainer import PolicyWithMemory, Trainer, check_config_type, hyperparameters
 
@@ -103,6 +108,7 @@ class HierarchyConfig:
     subgoal_testing_rate: float = 0.3  # HAC: probability of keeping the original transition
     hiro_candidates: int = 10
     huber: bool = True
+    normalize_obs: bool = True  # running mean / std of observations at both levels' inputs
     actor_hidden: tuple[int, ...] = (256, 256)
     critic_hidden: tuple[int, ...] = (256, 256)
     activation: str = "relu"
@@ -161,7 +167,8 @@ class HierarchyState:
     worker: Level
     log_lambda: jnp.ndarray  # () CHER's log-lambda (constant unless dynamic_lambda)
     lambda_opt: optax.OptState
-    buffer: replay.ReplayBuffer  # items: see ``period_item``
+    buffer: replay.ReplayBuffer  # items: see ``period_item`` (raw observations)
+    obs_stats: RunningStats  # of the observations collected so far
     env_state: object
     obs: jnp.ndarray  # (num_envs, obs_dim)
     key: jnp.ndarray
@@ -170,7 +177,8 @@ class HierarchyState:
 
 
 def worker_input(obs, goal):
-    """What the worker sees: [obs, goal] (..., obs_dim + goal_dim)."""
+    """What the worker sees: [obs, goal] (..., obs_dim + goal_dim), both as the networks take
+    them (normalised observation, goal scaled to [-1, 1])."""
     return jnp.concatenate([obs, goal], axis=-1)
 
 
@@ -243,6 +251,14 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
     def to_goal(raw):
         return nets.scale_action(raw, g_low, g_high)
 
+    def norm(stats: RunningStats, obs):
+        return stats.normalize(obs) if config.normalize_obs else obs
+
+    def worker_in(stats: RunningStats, obs, goal):
+        """The worker network's input for a raw observation and a goal in goal units (the goal
+        is mapped linearly, not clipped, so CHER's gradient passes through it)."""
+        return worker_input(norm(stats, obs), 2.0 * (goal - g_low) / (g_high - g_low) - 1.0)
+
     def worker_reward(obs, goal, next_obs):
         if relative:
             return goals.worker_reward_relative(obs, goal, next_obs, idx)
@@ -281,7 +297,8 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
                               jnp.zeros((goal_dim,)))
         return HierarchyState(manager, worker, log_lambda,
                               optax.adam(hparams["lambda_lr"]).init(log_lambda),
-                              replay.init(example, config.capacity), env_state, obs, key,
+                              replay.init(example, config.capacity),
+                              RunningStats.create(obs_dim), env_state, obs, key,
                               jnp.zeros((), jnp.int32), td3.copy_tree(hparams))
 
     # --- acting --------------------------------------------------------------------------------
@@ -300,13 +317,15 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         env_state, obs, key = carry
         hp, uniform = state.hparams, state.env_steps < config.random_steps
         key, k_goal = jax.random.split(key)
-        raw_goal = explore(k_goal, goal_net.apply(state.manager.actor, obs), uniform, hp)
+        stats = state.obs_stats
+        raw_goal = explore(k_goal, goal_net.apply(state.manager.actor, norm(stats, obs)), uniform,
+                           hp)
         meta_obs, goal0 = obs, to_goal(raw_goal)
 
         def worker_step(c, _):
             env_state, obs, goal, alive, key = c
             key, k_act, k_env = jax.random.split(key, 3)
-            raw = explore(k_act, actor_net.apply(state.worker.actor, worker_input(obs, goal)),
+            raw = explore(k_act, actor_net.apply(state.worker.actor, worker_in(stats, obs, goal)),
                           uniform, hp)
             nobs, env_state, reward, term, trunc, info = venv.step(
                 k_env, env_state, nets.scale_action(raw, act_low, act_high), env_params)
@@ -345,24 +364,25 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
             held = jnp.where(relabel[:, None, None], hindsight, held)
         obs, next_obs = take_step(p["obs"], j), take_step(p["obs"], j + 1)
         goal = take_step(held, j)
-        return {"obs": worker_input(obs, goal), "action": take_step(p["action"], j),
+        stats = state.obs_stats
+        return {"obs": worker_in(stats, obs, goal), "action": take_step(p["action"], j),
                 "reward": worker_reward(obs, goal, next_obs),
                 "terminated": take_step(p["terminated"], j),
-                "next_obs": worker_input(next_obs, next_goal(obs, goal, next_obs))}
+                "next_obs": worker_in(stats, next_obs, next_goal(obs, goal, next_obs))}
 
-    def worker_policy_of(worker: Level):
-        return lambda o, g: actor_net.apply(worker.actor, worker_input(o, g))
+    def worker_policy_of(state: HierarchyState):
+        return lambda o, g: actor_net.apply(state.worker.actor, worker_in(state.obs_stats, o, g))
 
     def manager_batch(state: HierarchyState, key):
-        """Manager transitions of sampled periods (HIRO / HAC relabel the goal), and one valid
-        worker step per period for CHER's cooperative term."""
+        """Manager transitions of sampled periods (HIRO / HAC relabel the goal; observations
+        normalised), and one valid worker step per period (raw) for CHER's cooperative term."""
         k_periods, k_step, k_relabel = jax.random.split(key, 3)
         p = replay.sample(state.buffer, k_periods, config.batch_size)
         raw_goal = p["goal"]
         if variant == "hiro":
             mask = jnp.arange(k)[None] < p["num_valid"][:, None]
             relabelled = jax.vmap(lambda kk, o, a, g, m: goals.hiro_relabel(
-                kk, worker_policy_of(state.worker), o, a, g, idx, g_low, g_high, 1.0,
+                kk, worker_policy_of(state), o, a, g, idx, g_low, g_high, 1.0,
                 config.hiro_candidates, relative, m))(
                 jax.random.split(k_relabel, config.batch_size), p["obs"], p["action"],
                 to_goal(raw_goal), mask)
@@ -374,8 +394,9 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
             raw_goal = jnp.where(relabel[:, None], unscale(achieved, g_low, g_high), raw_goal)
         j = sample_steps(k_step, p["num_valid"])
         meta_obs = p["obs"][:, 0]
-        transitions = {"obs": meta_obs, "action": raw_goal, "reward": p["manager_reward"],
-                       "terminated": p["manager_terminated"], "next_obs": p["obs"][:, -1]}
+        transitions = {"obs": norm(state.obs_stats, meta_obs), "action": raw_goal,
+                       "reward": p["manager_reward"], "terminated": p["manager_terminated"],
+                       "next_obs": norm(state.obs_stats, p["obs"][:, -1])}
         worker_step = {"meta_obs": meta_obs, "obs": take_step(p["obs"], j),
                        "next_obs": take_step(p["obs"], j + 1),
                        "action": take_step(p["action"], j)}
@@ -436,9 +457,11 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         m, w = state.manager, state.worker
         batch = jax.tree.map(lambda x: x[-1], worker_step)
         q1_m, q1_w = td3.first_critic(m.critic), td3.first_critic(w.critic)
-        manager_q = lambda o, g: critic_net.apply(q1_m, o, unscale(g, g_low, g_high))  # noqa: E731
-        worker_q = lambda o, g, a: critic_net.apply(q1_w, worker_input(o, g), a)  # noqa: E731
-        policy = lambda params, o: to_goal(goal_net.apply(params, o))  # noqa: E731
+        stats = state.obs_stats  # the closures take raw observations (CHER's goal transition)
+        manager_q = lambda o, g: critic_net.apply(  # noqa: E731
+            q1_m, norm(stats, o), unscale(g, g_low, g_high))
+        worker_q = lambda o, g, a: critic_net.apply(q1_w, worker_in(stats, o, g), a)  # noqa: E731
+        policy = lambda params, o: to_goal(goal_net.apply(params, norm(stats, o)))  # noqa: E731
         if variant == "cher":
             lam = jnp.exp(state.log_lambda)
             actor, actor_opt, loss, _ = td3.gradient_step(
@@ -479,7 +502,9 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
             lambda c, x: meta_period(state, c, x), (state.env_state, state.obs, state.key), None,
             length=periods_per_unit)
         items = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), items)
-        state = state.replace(buffer=replay.add_batch(state.buffer, items), env_state=env_state,
+        obs_stats = state.obs_stats.update(tr.obs) if config.normalize_obs else state.obs_stats
+        state = state.replace(buffer=replay.add_batch(state.buffer, items), obs_stats=obs_stats,
+                              env_state=env_state,
                               obs=obs, key=key,
                               env_steps=state.env_steps + config.manager_actor_period
                               * config.num_envs)
@@ -515,7 +540,7 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         since the goal was set, the observation it was set at)."""
 
         def manager_goal(obs):
-            return to_goal(goal_net.apply(state.manager.actor, obs))
+            return to_goal(goal_net.apply(state.manager.actor, norm(state.obs_stats, obs)))
 
         def init_memory(obs):
             return manager_goal(obs), jnp.zeros((), jnp.int32), obs
@@ -525,7 +550,7 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
             held = next_goal(prev_obs, goal, obs)
             goal = jnp.where(t % k == 0, manager_goal(obs), held)
             action = nets.scale_action(actor_net.apply(state.worker.actor,
-                                                       worker_input(obs, goal)),
+                                                       worker_in(state.obs_stats, obs, goal)),
                                        act_low, act_high)
             return action, (goal, t + 1, obs)
 
