@@ -25,12 +25,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import time
 
 import jax
+from train_throughput import time_chunk
 
 from trafjax import experiments, runner
-from trafjax.envs.base import SYNC_AXIS
 
 ITERATIONS = 2  # of 1000 steps per timed chunk
 
@@ -44,21 +43,7 @@ def measure(task: str, label: str, seeds: int) -> dict:
         random_steps = 10**9 if label == "collect only" else 0
         exp = experiments.load(f"{variant}_{task}", [f"random_steps={random_steps}"])
     run = runner.build(dataclasses.replace(exp, seeds=seeds))
-    trainer = run.trainer
-    chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, ITERATIONS), axis_name=SYNC_AXIS),
-                    donate_argnums=0)
-    states = run.init_states()
-    t0 = time.perf_counter()
-    states, m = chunk(states)
-    jax.block_until_ready(m)
-    t1 = time.perf_counter()
-    states, m = chunk(states)
-    jax.block_until_ready(m)
-    t2 = time.perf_counter()
-    steps = seeds * ITERATIONS * trainer.steps_per_iteration
-    return {"task": task, "method": label, "seeds": seeds, "env_steps": steps,
-            "compile_s": (t1 - t0) - (t2 - t1), "run_s": t2 - t1,
-            "env_steps_per_s": steps / (t2 - t1)}
+    return {"task": task, "method": label, "seeds": seeds, **time_chunk(run, ITERATIONS)}
 
 
 def main(argv=None) -> int:

@@ -24,12 +24,11 @@ ITERATIONS = {"ppo": 4, "trpo": 1, "td3": 2, "es": 1, "ars": 1}  # per timed chu
 OVERRIDES = {"td3": ["random_steps=0"]}  # time TD3's learning phase, not its random warm-up
 
 
-def measure(algorithm: str, seeds: int) -> dict:
-    exp = experiments.load(f"{algorithm}_ring", OVERRIDES.get(algorithm, []))
-    exp = dataclasses.replace(exp, seeds=seeds)
-    run = runner.build(exp)
-    trainer, k = run.trainer, ITERATIONS[algorithm]
-    chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, k), axis_name=SYNC_AXIS),
+def time_chunk(run: runner.Run, iterations: int) -> dict:
+    """Compile and run the runner's chunk function (``iterations`` iterations, vmapped over
+    ``SYNC_AXIS``, state donated) twice: -> compile time, run time and env steps of one chunk."""
+    trainer = run.trainer
+    chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, iterations), axis_name=SYNC_AXIS),
                     donate_argnums=0)
     states = run.init_states()
     t0 = time.perf_counter()
@@ -39,10 +38,16 @@ def measure(algorithm: str, seeds: int) -> dict:
     states, m = chunk(states)
     jax.block_until_ready(m)
     t2 = time.perf_counter()
-    steps = seeds * k * trainer.steps_per_iteration
-    return {"algorithm": algorithm, "seeds": seeds, "iterations": k,
-            "env_steps": steps, "compile_s": (t1 - t0) - (t2 - t1), "run_s": t2 - t1,
+    steps = run.num_seeds * iterations * trainer.steps_per_iteration
+    return {"env_steps": steps, "compile_s": (t1 - t0) - (t2 - t1), "run_s": t2 - t1,
             "env_steps_per_s": steps / (t2 - t1)}
+
+
+def measure(algorithm: str, seeds: int) -> dict:
+    exp = experiments.load(f"{algorithm}_ring", OVERRIDES.get(algorithm, []))
+    run = runner.build(dataclasses.replace(exp, seeds=seeds))
+    k = ITERATIONS[algorithm]
+    return {"algorithm": algorithm, "seeds": seeds, "iterations": k, **time_chunk(run, k)}
 
 
 def main(argv=None) -> int:

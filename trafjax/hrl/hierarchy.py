@@ -70,14 +70,20 @@ from trafjax.rl import networks as nets
 from trafjax.rl import replay, td3
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.rollout import Transition, mean_episode_return, training_env
-from trafjax.rl.trainer import PolicyWithMemory, Trainer, check_config_type, hyperparameters
+from trafjax.rl.trainer import (
+    PolicyWithMemory,
+    StepBudget,
+    Trainer,
+    check_config_type,
+    hyperparameters,
+)
 
 Variant = Literal["hrl", "cher", "hiro", "hac"]
 VARIANTS = ("hrl", "cher", "hiro", "hac")
 
 
 @dataclasses.dataclass(frozen=True)
-class HierarchyConfig:
+class HierarchyConfig(StepBudget):
     """Settings of the hierarchy; defaults are the thesis's (parameters.md, "TD3 as used for CHER"
     and "Hierarchy"). Floats are traced hyperparameters; the rest is static."""
 
@@ -139,14 +145,6 @@ class HierarchyConfig:
     def capacity(self) -> int:
         """Meta-periods the buffer holds."""
         return self.buffer_size // self.meta_period
-
-    @property
-    def steps_per_iteration(self) -> int:
-        return self.num_envs * self.steps_per_iter
-
-    @property
-    def num_iterations(self) -> int:
-        return max(1, self.total_steps // self.steps_per_iteration)
 
 
 @struct.dataclass

@@ -44,13 +44,13 @@ from trafjax.rl import networks as nets
 from trafjax.rl import replay
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.rollout import collect, mean_episode_return, training_env
-from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
+from trafjax.rl.trainer import StepBudget, Trainer, check_config_type, hyperparameters
 
 NUM_CRITICS = 2
 
 
 @dataclasses.dataclass(frozen=True)
-class TD3Config:
+class TD3Config(StepBudget):
     """TD3 settings; defaults are those of TD3 as used for CHER (parameters.md), with one
     gradient step per env step. Floats are traced hyperparameters; the rest is static."""
 
@@ -101,14 +101,6 @@ class TD3Config:
     def unit_gradient_steps(self) -> int:
         """Gradient steps per unit: a multiple of ``policy_delay``."""
         return self.gradient_steps * self._phases_per_unit
-
-    @property
-    def steps_per_iteration(self) -> int:
-        return self.num_envs * self.steps_per_iter
-
-    @property
-    def num_iterations(self) -> int:
-        return max(1, self.total_steps // self.steps_per_iteration)
 
 
 @struct.dataclass

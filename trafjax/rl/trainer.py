@@ -93,6 +93,19 @@ class RolloutBudget:
         return max(1, self.total_steps // self.steps_per_iteration)
 
 
+class StepBudget:
+    """Mixin for off-policy configs with ``total_steps``, ``num_envs`` and ``steps_per_iter``
+    (steps of each env per iteration)."""
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.steps_per_iter
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_steps // self.steps_per_iteration)
+
+
 def check_config_type(config, cls):
     if not isinstance(config, cls):
         raise TypeError(f"expected a {cls.__name__}, got {type(config).__name__}")
