@@ -64,7 +64,6 @@ import numpy as np
 import optax
 from flax import struct
 
-from trafjax.envs.base import any_across_replicas
 from trafjax.hrl import cher, goals
 from trafjax.rl import networks as nets
 from trafjax.rl import replay, td3
@@ -511,13 +510,9 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
             s, info = learn_unit(state.replace(**fields))
             return learned(s), info
 
-        def wait(fields):
-            info = jax.eval_shape(learn, fields)[1]
-            return fields, jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), info)
-
         started = ((state.env_steps >= config.random_steps)
                    & (state.buffer.size >= config.batch_size))
-        fields, info = jax.lax.cond(any_across_replicas(started), learn, wait, learned(state))
+        fields, info = td3.learn_when(started, learn, learned(state))
         valid = step["valid"].astype(jnp.float32)
         collected = {"worker_reward": jnp.sum(step["r_w"] * valid) / jnp.sum(valid),
                      "goal_error": jnp.sum(step["goal_error"] * valid) / jnp.sum(valid)}

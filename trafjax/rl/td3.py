@@ -201,6 +201,23 @@ def update_actor(actor_params, opt_state, tx, actor_fn: Callable, q_fn: Callable
     return params, opt_state, {"actor_loss": loss}
 
 
+def learn_when(started, learn: Callable, fields):
+    """``learn(fields) -> (fields, info)`` once ``started``, else ``fields`` unchanged and NaN
+    info of the same shape.
+
+    ``started`` should depend on the step count only, which replicas (seeds, grid points)
+    vmapped over SYNC_AXIS share; it is OR-ed over them, so the cond stays a real branch there
+    too: no gradient work before the start, no select over the learner state after it.
+    (Vmapped without the axis name it becomes a select: correct, a little slower.)
+    """
+
+    def wait(f):
+        info = jax.eval_shape(learn, f)[1]
+        return f, jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), info)
+
+    return jax.lax.cond(any_across_replicas(started), learn, wait, fields)
+
+
 LEARNER_FIELDS = ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt",
                   "key")
 
@@ -308,18 +325,9 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
                                    length=config.unit_gradient_steps // delay)
             return _learner(s), info
 
-        def wait(learner):
-            info = jax.eval_shape(learn, learner)[1]
-            return learner, jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), info)
-
-        # Learning starts once random_steps env steps and a batch are stored. The predicate
-        # depends on the step count only, which replicas (seeds, grid points) vmapped over
-        # SYNC_AXIS share, so the cond stays a real branch there too: no gradient work before the
-        # start, no select over the learner state after it. (Vmapped without the axis name it
-        # becomes a select per unit: correct, a little slower.)
         started = ((state.env_steps >= config.random_steps)
                    & (state.buffer.size >= config.batch_size))
-        learner, info = jax.lax.cond(any_across_replicas(started), learn, wait, _learner(state))
+        learner, info = learn_when(started, learn, _learner(state))
         return state.replace(**learner), (tr, info)
 
     def iteration(state: TD3State):
