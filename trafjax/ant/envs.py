@@ -79,6 +79,12 @@ class AntSpaces:
     """Action, goal and goal-index description shared by the ant tasks."""
 
     goal_indices: tuple[int, ...] = tuple(range(NQ))
+    pipeline: str
+
+    @property
+    def physics(self) -> AntPhysics:
+        """The Brax physics of the env's ``pipeline``."""
+        return AntPhysics(self.pipeline)
 
     def action_space(self, params) -> Box:
         return Box(np.float32(-CTRL_LIMIT), np.float32(CTRL_LIMIT), (NU,))
@@ -140,10 +146,6 @@ class AntNavigationEnv(AntSpaces, Env):
             raise ValueError(f"unknown goal_sampling {self.goal_sampling!r}; "
                              "use uniform or choice")
         AntPhysics(self.pipeline)  # validates the name
-
-    @property
-    def physics(self) -> AntPhysics:
-        return AntPhysics(self.pipeline)
 
     @property
     def walls(self) -> np.ndarray:
@@ -275,10 +277,6 @@ class AntGatherEnv(AntSpaces, Env):
         if self.num_apples + self.num_bombs > len(self.candidate_cells):
             raise ValueError("too many objects for the free even-coordinate cells")
         AntPhysics(self.pipeline)  # validates the name
-
-    @property
-    def physics(self) -> AntPhysics:
-        return AntPhysics(self.pipeline)
 
     @property
     def walls(self) -> np.ndarray:

@@ -58,6 +58,11 @@ class GoalSpeedSpaces:
     features: int
 
     @property
+    def scenario(self) -> Scenario:
+        """The static scenario the env steps (built by the env's ``_build``)."""
+        return self._build()[0]
+
+    @property
     def frame_size(self) -> int:
         return self.features * self.agents
 
@@ -147,10 +152,6 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
             noise_form=self.noise_form,
             pi_history_steps=1,
         )
-
-    @property
-    def scenario(self) -> Scenario:
-        return self._build()[0]
 
     @property
     def av_slots(self) -> np.ndarray:
@@ -282,10 +283,6 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
             noise_form=self.noise_form,
             pi_history_steps=1,
         )
-
-    @property
-    def scenario(self) -> Scenario:
-        return self._build()[0]
 
     features = HIGHWAY_FEATURES
 

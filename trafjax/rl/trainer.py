@@ -80,19 +80,6 @@ def with_memory(policy) -> PolicyWithMemory:
     return PolicyWithMemory(lambda obs: (), lambda carry, obs: (policy(obs), carry))
 
 
-class RolloutBudget:
-    """Mixin for on-policy configs with ``total_steps``, ``num_envs`` and ``num_steps`` (steps of
-    each env per iteration)."""
-
-    @property
-    def steps_per_iteration(self) -> int:
-        return self.num_envs * self.num_steps
-
-    @property
-    def num_iterations(self) -> int:
-        return max(1, self.total_steps // self.steps_per_iteration)
-
-
 class StepBudget:
     """Mixin for off-policy configs with ``total_steps``, ``num_envs`` and ``steps_per_iter``
     (steps of each env per iteration)."""
@@ -104,6 +91,15 @@ class StepBudget:
     @property
     def num_iterations(self) -> int:
         return max(1, self.total_steps // self.steps_per_iteration)
+
+
+class RolloutBudget(StepBudget):
+    """Mixin for on-policy configs with ``total_steps``, ``num_envs`` and ``num_steps`` (steps of
+    each env per iteration)."""
+
+    @property
+    def steps_per_iter(self) -> int:
+        return self.num_steps
 
 
 def check_config_type(config, cls):
