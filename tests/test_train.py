@@ -149,3 +149,36 @@ def test_resume_ends_where_an_uninterrupted_run_ends(tiny, tmp_path):
     restored = runner.restore_final_states(run, tmp_path / "cut")
     np.testing.assert_array_equal(jax.tree.leaves(restored.policy)[0],
                                   jax.tree.leaves(full.policy)[0])
+
+
+def test_frozen_worker_is_loaded_from_a_run_and_never_trained(tmp_path, capsys):
+    """Worker transfer (thesis Ch. 4.5.5): a new run's worker is one seed's final worker of an
+    earlier hierarchy run, unchanged by training, while the new manager learns; a worker that
+    sees a different part of the observation is refused."""
+    path = tmp_path / "tiny_highway.toml"
+    path.write_text(HIERARCHY_HIGHWAY.replace("seeds = 1", "seeds = 2"))
+    source = tmp_path / "source"
+    assert train.main(["--exp", str(path), "--out", str(source), "--no-progress"]) == 0
+    target = tmp_path / "target"
+    assert train.main(["--exp", str(path), "--out", str(target), "--no-progress",
+                       "--set", f"frozen_worker={source}", "--set", "frozen_worker_seed=1"]) == 0
+    capsys.readouterr()
+    src_run, dst_run = runner.load_run(source), runner.load_run(target)
+    src = runner.restore_final_states(src_run, source)
+    dst = runner.restore_final_states(dst_run, target)
+    for seed in range(2):
+        for part in ("worker", "worker_stats"):
+            jax.tree.map(lambda a, b, s=seed: np.testing.assert_array_equal(a[s], b[1]),
+                         getattr(dst, part), getattr(src, part))
+    init = dst_run.init_states()
+    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), dst.manager.actor,
+                         init.manager.actor)
+    assert max(jax.tree.leaves(moved)) > 0.0  # the new manager trained
+    header = (target / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert "manager_critic_loss" in header and "worker_critic_loss" not in header
+    narrow = experiments.load(str(path), [f"frozen_worker={source}", "worker_obs_size=3"])
+    with pytest.raises(ValueError, match="does not fit"):
+        runner.build(narrow)
+    with pytest.raises(ValueError, match="not a seed"):
+        runner.build(experiments.load(str(path), [f"frozen_worker={source}",
+                                                  "frozen_worker_seed=5"]))

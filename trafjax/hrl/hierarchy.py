@@ -45,6 +45,15 @@ and actor every ``manager_actor_period``. A *unit* of ``manager_actor_period`` s
 then its updates run; before ``random_steps`` env steps are stored, both levels act uniformly at
 random, and until then (and until ``batch_size`` meta-periods are stored) nothing trains.
 
+What the worker sees. ``worker_obs_size`` = n restricts the worker's observation to obs[:n] (the
+ant tasks use 29, the ant's own qpos and qvel, leaving the task context - range sensors, the goal's
+position - to the manager), so one worker fits tasks whose observations differ past it. Worker
+transfer (thesis Ch. 4.5.5): ``frozen_worker`` names a hierarchy run folder; seed
+``frozen_worker_seed`` of its final worker (networks, targets and observation statistics) becomes
+this run's worker, acts on its own policy from the first step (only the manager explores at random
+first) and is never updated; the new manager trains as its variant says (CHER's cooperative term
+then uses the frozen worker's critic).
+
 Metrics per iteration: ``env_steps``, ``mean_return`` (env episodes ended in it), the worker's
 and manager's ``*_critic_loss``, ``*_q_mean`` and ``*_actor_loss``, ``worker_value`` (mean
 r_w + Q_w at the manager's current goals, what dynamic lambda compares with delta), ``lambda``,
@@ -114,6 +123,9 @@ class HierarchyConfig(StepBudget):
     hiro_candidates: int = 10
     huber: bool = True
     normalize_obs: bool = True  # running mean / std of observations at both levels' inputs
+    worker_obs_size: int = 0  # the worker sees obs[:n] (0: all); ant tasks: 29, the ant's state
+    frozen_worker: str = ""  # a hierarchy run folder: its final worker is loaded and not trained
+    frozen_worker_seed: int = 0  # which seed of that run (Ch. 4.5.5 worker transfer)
     actor_hidden: tuple[int, ...] = (256, 256)
     critic_hidden: tuple[int, ...] = (256, 256)
     activation: str = "relu"
@@ -139,6 +151,8 @@ class HierarchyConfig(StepBudget):
                              f"manager_actor_period ({unit})")
         if self.capacity < self.num_envs * unit // self.meta_period:
             raise ValueError("buffer_size is smaller than one unit of collected meta-periods")
+        if self.worker_obs_size < 0 or self.frozen_worker_seed < 0:
+            raise ValueError("worker_obs_size and frozen_worker_seed must be non-negative")
 
     @property
     def capacity(self) -> int:
@@ -165,12 +179,29 @@ class HierarchyState:
     log_lambda: jnp.ndarray  # () CHER's log-lambda (constant unless dynamic_lambda)
     lambda_opt: optax.OptState
     buffer: replay.ReplayBuffer  # items: see ``period_item`` (raw observations)
-    obs_stats: RunningStats  # of the observations collected so far
+    obs_stats: RunningStats  # of the observations collected so far (the manager's inputs)
+    worker_stats: RunningStats  # of the worker's part of them (frozen with a frozen worker)
     env_state: object
     obs: jnp.ndarray  # (num_envs, obs_dim)
     key: jnp.ndarray
     env_steps: jnp.ndarray  # () int32, env steps so far over all envs
     hparams: dict
+
+
+def load_frozen_worker(run_dir: str, seed: int):
+    """The final worker ``Level`` and worker observation statistics of seed ``seed`` of the
+    hierarchy run in ``run_dir`` (host arrays)."""
+    from trafjax import runner  # the runner builds trainers: imported here, not at module level
+
+    run = runner.load_run(run_dir)
+    if run.experiment.algorithm != "hierarchy":
+        raise ValueError(f"frozen_worker {run_dir} is a {run.experiment.algorithm} run, not a "
+                         "hierarchy run")
+    if not 0 <= seed < run.num_seeds:
+        raise ValueError(f"frozen_worker_seed {seed} is not a seed of {run_dir} "
+                         f"({run.num_seeds} seeds)")
+    states = runner.restore_final_states(run, run_dir)
+    return jax.tree.map(lambda x: np.asarray(x[seed]), (states.worker, states.worker_stats))
 
 
 def worker_input(obs, goal):
@@ -236,6 +267,10 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
     g_high = np.asarray(goal_space.high, np.float32) * np.ones(goal_space.shape, np.float32)
     act_dim, goal_dim = act_space.shape[0], goal_space.shape[0]
     obs_dim = env.observation_space(env_params).shape[0]
+    worker_obs_dim = config.worker_obs_size or obs_dim
+    if worker_obs_dim > obs_dim:
+        raise ValueError(f"worker_obs_size {worker_obs_dim} exceeds the observation size {obs_dim}")
+    frozen = bool(config.frozen_worker)
     if len(idx) != goal_dim:
         raise ValueError(f"goal_indices has {len(idx)} entries but the goal space {goal_dim}")
     k, relative, variant = config.meta_period, config.relative_goals, config.variant
@@ -252,9 +287,11 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         return stats.normalize(obs) if config.normalize_obs else obs
 
     def worker_in(stats: RunningStats, obs, goal):
-        """The worker network's input for a raw observation and a goal in goal units (the goal
-        is mapped linearly, not clipped, so CHER's gradient passes through it)."""
-        return worker_input(norm(stats, obs), 2.0 * (goal - g_low) / (g_high - g_low) - 1.0)
+        """The worker network's input for a raw observation (its first ``worker_obs_dim``
+        entries, normalised by the worker's ``stats``) and a goal in goal units (mapped linearly,
+        not clipped, so CHER's gradient passes through it)."""
+        return worker_input(norm(stats, obs[..., :worker_obs_dim]),
+                            2.0 * (goal - g_low) / (g_high - g_low) - 1.0)
 
     def worker_reward(obs, goal, next_obs):
         if relative:
@@ -281,10 +318,27 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         return Level(actor, critic, td3.copy_tree(actor), td3.copy_tree(critic),
                      actor_tx.init(actor), critic_tx.init(critic))
 
+    def fresh_worker(key, hp):
+        return (init_level(key, actor_net, worker_obs_dim + goal_dim, act_dim, hp),
+                RunningStats.create(worker_obs_dim))
+
+    if frozen:
+        loaded = load_frozen_worker(config.frozen_worker, config.frozen_worker_seed)
+        expected = jax.eval_shape(fresh_worker, jax.random.PRNGKey(0),
+                                  hyperparameters(config))
+        shapes = lambda t: jax.tree.map(lambda x: x.shape, t)  # noqa: E731
+        if (jax.tree.structure(loaded) != jax.tree.structure(expected)
+                or shapes(loaded) != shapes(expected)):
+            raise ValueError(f"the worker of {config.frozen_worker} does not fit this task: it "
+                             f"must see {worker_obs_dim} observation entries and {goal_dim} goal "
+                             f"entries and act in {act_dim} dims with the same networks "
+                             "(set worker_obs_size to the observation part both tasks share)")
+
     def init(key, hparams):
         k_manager, k_worker, k_env, key = jax.random.split(key, 4)
         manager = init_level(k_manager, goal_net, obs_dim, goal_dim, hparams)
-        worker = init_level(k_worker, actor_net, obs_dim + goal_dim, act_dim, hparams)
+        worker, worker_stats = (jax.tree.map(jnp.asarray, loaded) if frozen
+                                else fresh_worker(k_worker, hparams))
         log_lambda = jnp.log(jnp.asarray(hparams["cooperative_gain"], jnp.float32))
         if config.dynamic_lambda:
             log_lambda = jnp.full((), cher.INITIAL_LOG_LAMBDA, jnp.float32)
@@ -295,7 +349,7 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         return HierarchyState(manager, worker, log_lambda,
                               optax.adam(hparams["lambda_lr"]).init(log_lambda),
                               replay.init(example, config.capacity),
-                              RunningStats.create(obs_dim), env_state, obs, key,
+                              RunningStats.create(obs_dim), worker_stats, env_state, obs, key,
                               jnp.zeros((), jnp.int32), td3.copy_tree(hparams))
 
     # --- acting --------------------------------------------------------------------------------
@@ -322,8 +376,9 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         def worker_step(c, _):
             env_state, obs, goal, alive, key = c
             key, k_act, k_env = jax.random.split(key, 3)
-            raw = explore(k_act, actor_net.apply(state.worker.actor, worker_in(stats, obs, goal)),
-                          uniform, hp)
+            raw = explore(k_act, actor_net.apply(state.worker.actor,
+                                                 worker_in(state.worker_stats, obs, goal)),
+                          uniform & (not frozen), hp)  # a frozen worker acts on its skills
             nobs, env_state, reward, term, trunc, info = venv.step(
                 k_env, env_state, nets.scale_action(raw, act_low, act_high), env_params)
             final = info["final_obs"]
@@ -361,14 +416,14 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
             held = jnp.where(relabel[:, None, None], hindsight, held)
         obs, next_obs = take_step(p["obs"], j), take_step(p["obs"], j + 1)
         goal = take_step(held, j)
-        stats = state.obs_stats
+        stats = state.worker_stats
         return {"obs": worker_in(stats, obs, goal), "action": take_step(p["action"], j),
                 "reward": worker_reward(obs, goal, next_obs),
                 "terminated": take_step(p["terminated"], j),
                 "next_obs": worker_in(stats, next_obs, next_goal(obs, goal, next_obs))}
 
     def worker_policy_of(state: HierarchyState):
-        return lambda o, g: actor_net.apply(state.worker.actor, worker_in(state.obs_stats, o, g))
+        return lambda o, g: actor_net.apply(state.worker.actor, worker_in(state.worker_stats, o, g))
 
     def manager_batch(state: HierarchyState, key):
         """Manager transitions of sampled periods (HIRO / HAC relabel the goal; observations
@@ -457,7 +512,8 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         stats = state.obs_stats  # the closures take raw observations (CHER's goal transition)
         manager_q = lambda o, g: critic_net.apply(  # noqa: E731
             q1_m, norm(stats, o), unscale(g, g_low, g_high))
-        worker_q = lambda o, g, a: critic_net.apply(q1_w, worker_in(stats, o, g), a)  # noqa: E731
+        worker_q = lambda o, g, a: critic_net.apply(  # noqa: E731
+            q1_w, worker_in(state.worker_stats, o, g), a)
         policy = lambda params, o: to_goal(goal_net.apply(params, norm(stats, o)))  # noqa: E731
         if variant == "cher":
             lam = jnp.exp(state.log_lambda)
@@ -483,8 +539,12 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         return state, {**info, "worker_value": jnp.mean(value), "lambda": lam}
 
     def learn_unit(state: HierarchyState):
-        state, worker_info = jax.lax.scan(
-            worker_group, state, None, length=config.manager_actor_period // config.policy_delay)
+        """The updates of one unit: the worker's (none for a frozen worker), then the manager's."""
+        worker_info = {}
+        if not frozen:
+            state, worker_info = jax.lax.scan(
+                worker_group, state, None,
+                length=config.manager_actor_period // config.policy_delay)
         state, manager_info = manager_update(state)
         return state, {**{n: jnp.mean(v) for n, v in worker_info.items()}, **manager_info}
 
@@ -499,8 +559,13 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
             lambda c, x: meta_period(state, c, x), (state.env_state, state.obs, state.key), None,
             length=periods_per_unit)
         items = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), items)
-        obs_stats = state.obs_stats.update(tr.obs) if config.normalize_obs else state.obs_stats
+        obs_stats, worker_stats = state.obs_stats, state.worker_stats
+        if config.normalize_obs:
+            obs_stats = obs_stats.update(tr.obs)
+            if not frozen:
+                worker_stats = worker_stats.update(tr.obs[..., :worker_obs_dim])
         state = state.replace(buffer=replay.add_batch(state.buffer, items), obs_stats=obs_stats,
+                              worker_stats=worker_stats,
                               env_state=env_state,
                               obs=obs, key=key,
                               env_steps=state.env_steps + config.manager_actor_period
@@ -543,7 +608,7 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
             held = next_goal(prev_obs, goal, obs)
             goal = jnp.where(t % k == 0, manager_goal(obs), held)
             action = nets.scale_action(actor_net.apply(state.worker.actor,
-                                                       worker_in(state.obs_stats, obs, goal)),
+                                                       worker_in(state.worker_stats, obs, goal)),
                                        act_low, act_high)
             return action, (goal, t + 1, obs)
 
