@@ -221,3 +221,22 @@ def test_registry_without_brax_gives_clear_error():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, env=env)
     assert 'pip install -e ".[ant]"' in out.stdout
+
+
+def test_an_ant_worker_fits_every_ant_task():
+    """The ant experiments' workers see obs[:29] (the ant's qpos and qvel), which every ant task
+    shares, so a Gather worker can be frozen into a Maze or Four Rooms hierarchy (Ch. 4.5.5)."""
+    from trafjax import experiments
+    from trafjax.hrl.hierarchy import make_train
+
+    shapes = []
+    for task in ("antgather", "antmaze", "antfourrooms"):
+        exp = experiments.load(f"cher_{task}", [])
+        assert exp.config.worker_obs_size == 29
+        env, params = trafjax.envs.make(exp.env)
+        assert env.observation_space(params).shape[0] > 29  # task context follows the ant
+        trainer = make_train(exp.config, env, params)
+        state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), trainer.default_hparams)
+        shapes.append(jax.tree.map(lambda x: x.shape, (state.worker, state.worker_stats)))
+    assert shapes[0] == shapes[1] == shapes[2]
+    assert shapes[0][1].mean == (29,)
