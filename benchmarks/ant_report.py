@@ -14,6 +14,10 @@ Reads the run folders written by
 antmaze, antfourrooms; missing folders are skipped). Every training seed's final deterministic
 policy drives ``--episodes`` episodes per evaluation setting. Printed as markdown tables:
 
+The ``goal error`` column is the hierarchy's last training ``goal_error`` (mean over seeds of
+|manager target - reached qpos| per goal entry, m and rad mixed: how reachable the manager's
+goals are for its worker).
+
 - Ant Gather: the episode return (apples - bombs) and the steps survived;
 - Ant Maze / Ant Four Rooms: per evaluation corner, the success rate (final torso distance under
   5 m) and the mean final distance (m); the same for the transfer runs.
@@ -174,12 +178,14 @@ def main(argv=None) -> int:
                 continue
             run, states = load(run_dir)
             info = runner.summary(run_dir)
-            lead = f"| {label} | {run.num_seeds} | {info['env_steps']:.0f} | {info['wall_s']:.0f}"
+            error = runner.final_metric(run_dir, "goal_error")
+            lead = (f"| {label} | {run.num_seeds} | {info['env_steps']:.0f} | "
+                    f"{info['wall_s']:.0f} | {'-' if np.isnan(error) else f'{error:.3f}'}")
             if not header_printed:
                 extra = (corner_header(run.env) if task in NAVIGATION
                          else "eval return (apples - bombs) | steps survived")
-                print(f"| method | seeds | env steps | train wall (s) | {extra} |")
-                print("|---" * (4 + extra.count("|") + 1) + "|")
+                print(f"| method | seeds | env steps | train wall (s) | goal error | {extra} |")
+                print("|---" * (5 + extra.count("|") + 1) + "|")
                 header_printed = True
             if task in NAVIGATION:
                 print(f"{lead} | {corner_row(corner_numbers(run, states, keys))} |")
