@@ -14,9 +14,11 @@ Reads the run folders written by
 antmaze, antfourrooms; missing folders are skipped). Every training seed's final deterministic
 policy drives ``--episodes`` episodes per evaluation setting. Printed as markdown tables:
 
-The ``goal error`` column is the hierarchy's last training ``goal_error`` (mean over seeds of
-|manager target - reached qpos| per goal entry, m and rad mixed: how reachable the manager's
-goals are for its worker).
+``goal reach`` is the mean (x, y) distance from the ant of the goals the manager set in the
+evaluation episodes (m): a small goal error with a small reach means easy goals, not a better
+worker. ``goal error`` is the hierarchy's last training ``goal_error`` (mean over seeds of
+|manager target - reached qpos| per goal entry, m and rad mixed: how reachable the manager's goals
+are for its worker).
 
 - Ant Gather: the episode return (apples - bombs) and the steps survived;
 - Ant Maze / Ant Four Rooms: per evaluation corner, the success rate (final torso distance under
@@ -54,8 +56,9 @@ TRANSFER_WORKERS = ("hrl", "hiro", "cher")
 
 def episode(env, params, policy, key):
     """One episode -> per-step arrays: obs (after the step), reward, alive (still running
-    before the step), the torso distance to the goal (NaN on Gather) and the manager's absolute
-    (x, y) target of every step (NaN for flat policies), and the final env state."""
+    before the step), the torso distance to the goal (NaN on Gather), the manager's absolute
+    (x, y) target of every step and its (x, y) distance from the ant (m; both NaN for flat
+    policies), and the final env state."""
     hierarchy = isinstance(policy, PolicyWithMemory)
     policy = with_memory(policy)
     k_reset, k_run = jax.random.split(key)
@@ -66,8 +69,9 @@ def episode(env, params, policy, key):
         action, memory = policy.step(memory, obs)
         # the hierarchy's memory: (goal relative to the obs it was set at, steps, that obs)
         target = memory[2][:2] + memory[0][:2] if hierarchy else jnp.full(2, jnp.nan)
+        reach = jnp.linalg.norm(memory[0][:2]) if hierarchy else jnp.nan
         next_obs, state, reward, terminated, truncated, info = env.step(k, state, action, params)
-        out = {"obs": next_obs, "reward": reward, "alive": alive, "target": target,
+        out = {"obs": next_obs, "reward": reward, "alive": alive, "target": target, "reach": reach,
                "distance": info.get("distance", jnp.nan)}
         return (next_obs, state, memory, alive & ~(terminated | truncated)), out
 
@@ -88,22 +92,36 @@ def make_rollouts(run):
     return jax.jit(lambda states, params, keys: batched(states, keys, params))
 
 
-def corner_numbers(run, states, keys) -> list[tuple[float, float]]:
-    """Per evaluation corner: (success rate, mean final distance in m) over seeds and keys."""
-    rollouts, out = make_rollouts(run), []
+def goal_reach(out) -> float:
+    """Mean (x, y) distance (m) from the ant of the goals the manager set (every k = 10 steps
+    while the episode ran); NaN for flat policies."""
+    reach, alive = np.asarray(out["reach"])[..., ::10], np.asarray(out["alive"])[..., ::10]
+    return float(np.mean(reach[alive])) if alive.any() else float("nan")
+
+
+def corner_numbers(run, states, keys) -> tuple[list[tuple[float, float]], float]:
+    """Per evaluation corner: (success rate, mean final distance in m) over seeds and keys; and
+    the goal reach over all of them."""
+    rollouts, out, reach = make_rollouts(run), [], []
     for corner in range(len(run.env.eval_goals)):
         params = run.env.with_goal(run.env_params, corner)
-        final = np.asarray(jax.device_get(rollouts(states, params, keys)[0]["distance"]))[..., -1]
+        episodes = jax.device_get(rollouts(states, params, keys)[0])
+        final = np.asarray(episodes["distance"])[..., -1]
         out.append((float(np.mean(final < float(params.success_distance))),
                     float(np.mean(final))))
-    return out
+        reach.append(goal_reach(episodes))
+    return out, float(np.mean(reach))
 
 
-def gather_numbers(run, states, keys) -> tuple[float, float]:
-    """(mean return = apples - bombs, mean steps survived) over seeds and keys."""
+def gather_numbers(run, states, keys) -> tuple[float, float, float]:
+    """(mean return = apples - bombs, mean steps survived, goal reach) over seeds and keys."""
     out, _ = jax.device_get(make_rollouts(run)(states, run.env_params, keys))
     return (float(np.mean(np.sum(out["reward"] * out["alive"], axis=-1))),
-            float(np.mean(np.sum(out["alive"], axis=-1))))
+            float(np.mean(np.sum(out["alive"], axis=-1))), goal_reach(out))
+
+
+def number(x: float, fmt: str = ".2f") -> str:
+    return "-" if np.isnan(x) else format(x, fmt)
 
 
 def load(run_dir: Path):
@@ -180,18 +198,20 @@ def main(argv=None) -> int:
             info = runner.summary(run_dir)
             error = runner.final_metric(run_dir, "goal_error")
             lead = (f"| {label} | {run.num_seeds} | {info['env_steps']:.0f} | "
-                    f"{info['wall_s']:.0f} | {'-' if np.isnan(error) else f'{error:.3f}'}")
+                    f"{info['wall_s']:.0f} | {number(error, '.3f')}")
             if not header_printed:
                 extra = (corner_header(run.env) if task in NAVIGATION
                          else "eval return (apples - bombs) | steps survived")
-                print(f"| method | seeds | env steps | train wall (s) | goal error | {extra} |")
-                print("|---" * (5 + extra.count("|") + 1) + "|")
+                print(f"| method | seeds | env steps | train wall (s) | goal error | goal reach "
+                      f"(m) | {extra} |")
+                print("|---" * (6 + extra.count("|") + 1) + "|")
                 header_printed = True
             if task in NAVIGATION:
-                print(f"{lead} | {corner_row(corner_numbers(run, states, keys))} |")
+                corners, reach = corner_numbers(run, states, keys)
+                print(f"{lead} | {number(reach)} | {corner_row(corners)} |")
             else:
-                ret, survived = gather_numbers(run, states, keys)
-                print(f"{lead} | {ret:.2f} | {survived:.0f} |")
+                ret, survived, reach = gather_numbers(run, states, keys)
+                print(f"{lead} | {number(reach)} | {ret:.2f} | {survived:.0f} |")
             runner.learning_curve(run_dir, ax=axes[t_index], label=label)
         axes[t_index].set_title(env_name)
     curves.tight_layout()
@@ -206,13 +226,14 @@ def main(argv=None) -> int:
                 continue
             run, states = load(run_dir)
             if not header_printed:
-                print(f"| target | worker | seeds | env steps | {corner_header(run.env)} |")
-                print("|---" * 10 + "|")
+                print(f"| target | worker | seeds | env steps | goal reach (m) | "
+                      f"{corner_header(run.env)} |")
+                print("|---" * 11 + "|")
                 header_printed = True
-            numbers = corner_numbers(run, states, keys)
+            corners, reach = corner_numbers(run, states, keys)
             info = runner.summary(run_dir)
             print(f"| {TASKS[task]} | {METHODS[method]} | {run.num_seeds} | "
-                  f"{info['env_steps']:.0f} | {corner_row(numbers)} |")
+                  f"{info['env_steps']:.0f} | {number(reach)} | {corner_row(corners)} |")
     topdown_figure(args.runs, keys, args.figures / "ant_topdown.png")
     return 0
 
