@@ -24,8 +24,9 @@ are for its worker).
 - Ant Maze / Ant Four Rooms: per evaluation corner, the success rate (final torso distance under
   5 m) and the mean final distance (m); the same for the transfer runs.
 
-Figures (in ``--figures``): ``ant_learning_curves.png`` (training-episode returns against env
-steps, mean and min-max over seeds, a panel per task) and ``ant_topdown.png`` (CHER's seed-0
+Figures (in ``--figures``): ``ant_learning_curves.png`` (training-episode returns and the
+hierarchies' goal error against env steps, mean and min-max over seeds, a column per task;
+``--curves-only`` redraws just this one) and ``ant_topdown.png`` (CHER's seed-0
 policy from above: its path and the manager's goals towards each Ant Maze corner, and one Ant
 Gather episode).
 """
@@ -175,19 +176,49 @@ def topdown_figure(runs: Path, keys, path: Path) -> None:
     plt.close(fig)
 
 
+def curves_figure(runs: Path, path: Path) -> None:
+    """Training-episode returns (top row) and the hierarchies' goal error (bottom row) against
+    env steps, a column per task that has runs."""
+    tasks = {task: [(label, runs / f"{method}_{task}") for method, label in METHODS.items()
+                    if (runs / f"{method}_{task}" / "metrics.csv").is_file()]
+             for task in TASKS}
+    tasks = {task: found for task, found in tasks.items() if found}
+    if not tasks:
+        return
+    fig, axes = plt.subplots(2, len(tasks), figsize=(5 * len(tasks), 7.5), dpi=120,
+                             sharex="col", squeeze=False)
+    thousands = matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1e3:g}k")
+    for column, (task, found) in enumerate(tasks.items()):
+        for label, run_dir in found:
+            runner.learning_curve(run_dir, ax=axes[0, column], label=label)
+            if label != METHODS["td3"]:
+                runner.learning_curve(run_dir, ax=axes[1, column], label=label,
+                                      column="goal_error")
+        axes[0, column].set_title(TASKS[task])
+        axes[0, column].set_xlabel("")
+        axes[1, column].xaxis.set_major_formatter(thousands)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", type=Path, default=Path("runs/ant"))
     p.add_argument("--episodes", type=int, default=2, help="episodes per seed and setting")
     p.add_argument("--figures", type=Path, default=Path("docs/figures"))
+    p.add_argument("--curves-only", action="store_true",
+                   help="only redraw ant_learning_curves.png from the metrics (no evaluation)")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
     args.figures.mkdir(parents=True, exist_ok=True)
     keys = jax.random.split(jax.random.PRNGKey(2026), args.episodes)
-    curves, axes = plt.subplots(1, len(TASKS), figsize=(15, 4), dpi=120)
-    for t_index, (task, env_name) in enumerate(TASKS.items()):
+    curves_figure(args.runs, args.figures / "ant_learning_curves.png")
+    if args.curves_only:
+        return 0
+    for task, env_name in TASKS.items():
         print(f"\n### {env_name}\n")
         header_printed = False
         for method, label in METHODS.items():
@@ -212,10 +243,6 @@ def main(argv=None) -> int:
             else:
                 ret, survived, reach = gather_numbers(run, states, keys)
                 print(f"{lead} | {number(reach)} | {ret:.2f} | {survived:.0f} |")
-            runner.learning_curve(run_dir, ax=axes[t_index], label=label)
-        axes[t_index].set_title(env_name)
-    curves.tight_layout()
-    curves.savefig(args.figures / "ant_learning_curves.png")
 
     print("\n### Worker transfer from ant-gather-v0 (frozen worker, new manager)\n")
     header_printed = False

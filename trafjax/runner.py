@@ -265,8 +265,10 @@ def nan_forward_fill(x: np.ndarray) -> np.ndarray:
     return out
 
 
-def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None, label=None):
-    """Mean and min-max band over seeds of ``mean_return`` against env steps."""
+def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None, label=None,
+                   column: str | None = None):
+    """Mean and min-max band over seeds of ``column`` (default: the episode return,
+    ``mean_return`` or ``policy_return``) against env steps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -275,7 +277,8 @@ def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None,
     with (Path(run_dir) / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
     # gradient-free learners report the unperturbed policy's return apart from the population's
-    column = "policy_return" if "policy_return" in rows[0] else "mean_return"
+    ylabel = column or "episode return"
+    column = column or ("policy_return" if "policy_return" in rows[0] else "mean_return")
     seeds = sorted({int(r["seed"]) for r in rows})
     steps = np.array(sorted({float(r["env_steps"]) for r in rows}))
     curves = np.full((len(seeds), len(steps)), np.nan)
@@ -294,7 +297,7 @@ def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None,
     line, = ax.plot(steps, mean, label=label or f"{len(seeds)} seeds, mean")
     ax.fill_between(steps, low, high, alpha=0.25, color=line.get_color())
     ax.set_xlabel("env steps")
-    ax.set_ylabel("episode return")
+    ax.set_ylabel(ylabel)
     ax.legend()
     if own:
         fig.tight_layout()
