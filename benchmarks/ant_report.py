@@ -245,8 +245,8 @@ def main(argv=None) -> int:
                 print(f"{lead} | {number(reach)} | {ret:.2f} | {survived:.0f} |")
 
     print("\n### Worker transfer from ant-gather-v0 (frozen worker, new manager)\n")
-    header_printed = False
     for task in NAVIGATION:
+        header_printed = False  # one header per target: the corners differ
         for method in TRANSFER_WORKERS:
             run_dir = args.runs / f"transfer_{method}_{task}"
             if not (run_dir / "summary.json").is_file():
