@@ -180,7 +180,7 @@ class HierarchyState:
     lambda_opt: optax.OptState
     buffer: replay.ReplayBuffer  # items: see ``period_item`` (raw observations)
     obs_stats: RunningStats  # of the observations collected so far (the manager's inputs)
-    worker_stats: RunningStats  # of the worker's part of them (frozen with a frozen worker)
+    worker_stats: RunningStats  # obs_stats of the worker's entries (a frozen worker's own)
     env_state: object
     obs: jnp.ndarray  # (num_envs, obs_dim)
     key: jnp.ndarray
@@ -562,8 +562,8 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         obs_stats, worker_stats = state.obs_stats, state.worker_stats
         if config.normalize_obs:
             obs_stats = obs_stats.update(tr.obs)
-            if not frozen:
-                worker_stats = worker_stats.update(tr.obs[..., :worker_obs_dim])
+            if not frozen:  # the worker's part of the same statistics
+                worker_stats = obs_stats.head(worker_obs_dim)
         state = state.replace(buffer=replay.add_batch(state.buffer, items), obs_stats=obs_stats,
                               worker_stats=worker_stats,
                               env_state=env_state,

@@ -27,5 +27,9 @@ class RunningStats:
         m2 = self.var * self.count + b_var * n + delta**2 * self.count * n / total
         return RunningStats(mean, m2 / total, total)
 
+    def head(self, n: int) -> RunningStats:
+        """The statistics of the first ``n`` observation entries."""
+        return RunningStats(self.mean[:n], self.var[:n], self.count)
+
     def normalize(self, obs, clip: float = 10.0):
         return jnp.clip((obs - self.mean) / jnp.sqrt(self.var + 1e-8), -clip, clip)
