@@ -46,7 +46,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from trafjax import runner  # noqa: E402
 from trafjax.ant.plot import plot_topdown  # noqa: E402
-from trafjax.rl.trainer import PolicyWithMemory, with_memory  # noqa: E402
+from trafjax.rl.trainer import EpisodeStep, PolicyWithMemory, policy_episode  # noqa: E402
 
 METHODS = {"td3": "TD3", "hrl": "HRL", "hiro": "HIRO", "hac": "HAC", "cher": "CHER"}
 TASKS = {"antgather": "ant-gather-v0", "antmaze": "ant-maze-v0",
@@ -61,24 +61,16 @@ def episode(env, params, policy, key):
     (x, y) target of every step and its (x, y) distance from the ant (m; both NaN for flat
     policies), and the final env state."""
     hierarchy = isinstance(policy, PolicyWithMemory)
-    policy = with_memory(policy)
-    k_reset, k_run = jax.random.split(key)
-    obs, state = env.reset(k_reset, params)
 
-    def body(carry, k):
-        obs, state, memory, alive = carry
-        action, memory = policy.step(memory, obs)
-        # the hierarchy's memory: (goal relative to the obs it was set at, steps, that obs)
-        target = memory[2][:2] + memory[0][:2] if hierarchy else jnp.full(2, jnp.nan)
-        reach = jnp.linalg.norm(memory[0][:2]) if hierarchy else jnp.nan
-        next_obs, state, reward, terminated, truncated, info = env.step(k, state, action, params)
-        out = {"obs": next_obs, "reward": reward, "alive": alive, "target": target, "reach": reach,
-               "distance": info.get("distance", jnp.nan)}
-        return (next_obs, state, memory, alive & ~(terminated | truncated)), out
+    def record(step: EpisodeStep) -> dict:
+        # the hierarchy's memory: (goal relative to the obs it was held at, steps, that obs)
+        goal, _, held_at = step.memory if hierarchy else (None, None, None)
+        return {"obs": step.next_obs, "reward": step.reward, "alive": step.alive,
+                "target": held_at[:2] + goal[:2] if hierarchy else jnp.full(2, jnp.nan),
+                "reach": jnp.linalg.norm(goal[:2]) if hierarchy else jnp.nan,
+                "distance": step.info.get("distance", jnp.nan)}
 
-    init = (obs, state, policy.init(obs), jnp.ones((), bool))
-    (_, state, _, _), out = jax.lax.scan(body, init, jax.random.split(k_run, env.horizon))
-    return out, state
+    return policy_episode(env, params, policy, key, record)
 
 
 def make_rollouts(run):

@@ -34,7 +34,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from trafjax import runner  # noqa: E402
 from trafjax.envs import make  # noqa: E402
 from trafjax.hrl import goals  # noqa: E402
-from trafjax.rl.trainer import PolicyWithMemory, with_memory  # noqa: E402
+from trafjax.rl.trainer import EpisodeStep, PolicyWithMemory, policy_episode  # noqa: E402
 from trafjax.sim import metrics, plot  # noqa: E402
 from trafjax.sim.step import Frame  # noqa: E402
 
@@ -59,22 +59,14 @@ def episode(env, params, policy, key):
     next observation, whether the episode was still running, and the ring length (NaN off the
     ring)."""
     memory_policy = isinstance(policy, PolicyWithMemory)
-    policy = with_memory(policy)
     idx = jnp.asarray(env.goal_indices)
-    k_reset, k_run = jax.random.split(key)
-    obs, state = env.reset(k_reset, params)
 
-    def body(carry, k):
-        obs, state, memory, alive = carry
-        action, memory = policy.step(memory, obs)
-        goal = memory[0] if memory_policy else jnp.full(idx.shape, jnp.nan)
-        obs, state, reward, terminated, truncated, _ = env.step(k, state, action, params)
-        out = {"frames": Frame.of(state.traffic), "reward": reward, "goal": goal,
-               "achieved": goals.goal_part(obs, idx), "alive": alive}
-        return (obs, state, memory, alive & ~(terminated | truncated)), out
+    def record(step: EpisodeStep) -> dict:
+        goal = step.memory[0] if memory_policy else jnp.full(idx.shape, jnp.nan)
+        return {"frames": Frame.of(step.state.traffic), "reward": step.reward, "goal": goal,
+                "achieved": goals.goal_part(step.next_obs, idx), "alive": step.alive}
 
-    init = (obs, state, policy.init(obs), jnp.ones((), bool))
-    _, out = jax.lax.scan(body, init, jax.random.split(k_run, env.horizon))
+    out, state = policy_episode(env, params, policy, key, record)
     out["length"] = getattr(state, "length", jnp.nan)
     return out
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from trafjax.envs import make, registered
 from trafjax.envs.ring import RingEnv, RingParams
-from trafjax.rl.trainer import with_memory
+from trafjax.rl.trainer import policy_episode
 from trafjax.sim import energy, metrics, models, plot, scenarios
 from trafjax.sim.step import Frame
 
@@ -62,21 +62,10 @@ def run_episode(env: RingEnv, params: RingParams, key, policy=None):
     ``Frame`` of every control step (leading axis = horizon). ``policy(obs) -> action``; the
     default sends zero actions (ignored by built-in controllers). A ``PolicyWithMemory`` (a
     hierarchy's manager and worker) carries its memory along the episode."""
-    key_reset, key_run = jax.random.split(key)
-    obs, state = env.reset(key_reset, params)
     if policy is None:
         zero = jnp.zeros(env.action_space(params).shape)
         policy = lambda obs: zero  # noqa: E731
-    policy = with_memory(policy)
-
-    def body(carry, k):
-        obs, state, memory = carry
-        action, memory = policy.step(memory, obs)
-        obs, state, *_ = env.step(k, state, action, params)
-        return (obs, state, memory), Frame.of(state.traffic)
-
-    _, frames = jax.lax.scan(body, (obs, state, policy.init(obs)),
-                             jax.random.split(key_run, env.horizon))
+    frames, _ = policy_episode(env, params, policy, key, lambda step: Frame.of(step.state.traffic))
     return frames
 
 

@@ -26,7 +26,7 @@ from trafjax.checkpoint import Checkpointer
 from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
 from trafjax.experiments import Experiment, algorithm_module, from_dict
-from trafjax.rl.trainer import Trainer, with_memory
+from trafjax.rl.trainer import Trainer, policy_episode
 
 TARGET_CHUNKS = 25  # about this many progress / log / checkpoint points per run
 
@@ -100,21 +100,9 @@ def make_evaluator(run: Run):
         return None
 
     def episode(state, key):
-        policy = with_memory(run.trainer.policy(state))
-        k_reset, k_run = jax.random.split(key)
-        obs, env_state = env.reset(k_reset, params)
-
-        def body(carry, k):
-            obs, env_state, memory, ret, alive = carry
-            action, memory = policy.step(memory, obs)
-            obs, env_state, reward, terminated, truncated, _ = env.step(k, env_state, action,
-                                                                        params)
-            ret = ret + jnp.where(alive, reward, 0.0)
-            return (obs, env_state, memory, ret, alive & ~(terminated | truncated)), None
-
-        init = (obs, env_state, policy.init(obs), jnp.zeros(()), jnp.ones((), bool))
-        (*_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
-        return ret
+        rewards, _ = policy_episode(env, params, run.trainer.policy(state), key,
+                                    lambda step: jnp.where(step.alive, step.reward, 0.0))
+        return jnp.sum(rewards)
 
     return jax.jit(jax.vmap(episode, in_axes=(0, None)))
 

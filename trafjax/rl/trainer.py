@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -78,6 +78,38 @@ def with_memory(policy) -> PolicyWithMemory:
     if isinstance(policy, PolicyWithMemory):
         return policy
     return PolicyWithMemory(lambda obs: (), lambda carry, obs: (policy(obs), carry))
+
+
+class EpisodeStep(NamedTuple):
+    """One step of ``policy_episode``, as ``record`` sees it."""
+
+    obs: Any  # the observation the policy acted on
+    memory: Any  # the policy's memory after acting (() for a plain policy)
+    next_obs: Any
+    state: Any  # the env state after the step
+    reward: Any
+    info: dict
+    alive: Any  # () bool: the episode was still running before this step
+
+
+def policy_episode(env, params, policy, key, record: Callable[[EpisodeStep], Any]):
+    """One ``env.horizon``-step episode of ``policy`` (``act(obs)`` or a ``PolicyWithMemory``)
+    from ``env.reset`` (no auto-reset; steps after the episode ended have ``alive`` False).
+    -> (``record`` of every step, leading axis horizon; the final env state)."""
+    policy = with_memory(policy)
+    k_reset, k_run = jax.random.split(key)
+    obs, state = env.reset(k_reset, params)
+
+    def body(carry, k):
+        obs, state, memory, alive = carry
+        action, memory = policy.step(memory, obs)
+        next_obs, state, reward, terminated, truncated, info = env.step(k, state, action, params)
+        out = record(EpisodeStep(obs, memory, next_obs, state, reward, info, alive))
+        return (next_obs, state, memory, alive & ~(terminated | truncated)), out
+
+    init = (obs, state, policy.init(obs), jnp.ones((), bool))
+    (_, state, _, _), out = jax.lax.scan(body, init, jax.random.split(k_run, env.horizon))
+    return out, state
 
 
 class StepBudget:
