@@ -85,74 +85,81 @@ from trafjax.rl.trainer import (
     check_config_type,
     hyperparameters,
 )
+from trafjax.validation import (
+    FINITE,
+    FRACTION,
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    POSITIVE_INT,
+    Range,
+    ValidationError,
+    checked,
+    fail,
+)
 
 Variant = Literal["hrl", "cher", "hiro", "hac"]
-VARIANTS = ("hrl", "cher", "hiro", "hac")
 
 
 @dataclasses.dataclass(frozen=True)
 class HierarchyConfig(StepBudget):
-    """Settings of the hierarchy; defaults are the thesis's (parameters.md, "TD3 as used for CHER"
-    and "Hierarchy"). Floats are traced hyperparameters; the rest is static."""
+    """Settings of the hierarchy, each with its valid range (checked on construction); defaults
+    are the thesis's (parameters.md, "TD3 as used for CHER" and "Hierarchy"). Floats are traced
+    hyperparameters; the rest is static. Noise scales are in half-ranges of the action (goal)
+    box, at both levels."""
 
     variant: Variant = "hrl"
-    total_steps: int = 1_000_000  # env steps over all envs (rounded down to whole iterations)
-    num_envs: int = 1
-    steps_per_iter: int = 1_000  # steps of each env per iteration
-    meta_period: int = 10  # k: env steps per manager decision
+    total_steps: int = checked(1_000_000, POSITIVE_INT, "env steps")  # all envs, whole iterations
+    num_envs: int = checked(1, POSITIVE_INT)
+    steps_per_iter: int = checked(1_000, POSITIVE_INT, "steps per env")  # per iteration
+    meta_period: int = checked(10, POSITIVE_INT, "env steps")  # k: per manager decision
     relative_goals: bool = False  # h(s, g, s') = s + g - s' (ant); absolute for traffic
-    random_steps: int = 10_000  # env steps (all envs) of uniform random goals and actions first
-    buffer_size: int = 200_000  # worker steps; the buffer holds buffer_size // meta_period periods
-    batch_size: int = 128
-    gamma: float = 0.99  # per env step for the worker, per meta-period for the manager
-    tau: float = 5e-3
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    policy_delay: int = 2  # worker critic updates per worker actor update
-    manager_critic_period: int = 10  # env steps per manager critic update
-    manager_actor_period: int = 20  # env steps per manager actor update
-    target_noise: float = 0.2  # in half-ranges of the action (goal) box, both levels
-    target_noise_clip: float = 0.5
-    exploration_noise: float = 0.1
-    manager_reward_scale: float = 1.0  # Ant Gather 10, Ant Maze / Four Rooms 0.1, traffic 1
-    cooperative_gain: float = 0.01  # CHER's fixed lambda
+    random_steps: int = checked(10_000, NON_NEGATIVE_INT, "env steps")  # uniform goals, actions
+    buffer_size: int = checked(200_000, POSITIVE_INT, "worker steps")  # // meta_period periods
+    batch_size: int = checked(128, POSITIVE_INT)
+    gamma: float = checked(0.99, FRACTION)  # per env step (worker), per meta-period (manager)
+    tau: float = checked(5e-3, td3.POLYAK_RATE)
+    actor_lr: float = checked(3e-4, POSITIVE)
+    critic_lr: float = checked(3e-4, POSITIVE)
+    policy_delay: int = checked(2, POSITIVE_INT)  # worker critic updates per worker actor update
+    manager_critic_period: int = checked(10, POSITIVE_INT, "env steps")  # per critic update
+    manager_actor_period: int = checked(20, POSITIVE_INT, "env steps")  # per actor update
+    target_noise: float = checked(0.2, NON_NEGATIVE)
+    target_noise_clip: float = checked(0.5, NON_NEGATIVE)
+    exploration_noise: float = checked(0.1, NON_NEGATIVE)
+    manager_reward_scale: float = checked(1.0, POSITIVE)  # Ant Gather 10, Maze 0.1, traffic 1
+    cooperative_gain: float = checked(0.01, NON_NEGATIVE)  # CHER's fixed lambda (0: plain HRL)
     dynamic_lambda: bool = False  # CHER: train log-lambda towards worker value ``delta``
-    delta: float = 0.0  # target of r_w + Q_w for dynamic lambda
-    lambda_lr: float = 3e-4
-    subgoal_testing_rate: float = 0.3  # HAC: probability of keeping the original transition
-    hiro_candidates: int = 10
+    delta: float = checked(0.0, FINITE)  # target of r_w + Q_w for dynamic lambda
+    lambda_lr: float = checked(3e-4, POSITIVE)
+    subgoal_testing_rate: float = checked(0.3, FRACTION)  # HAC: P(keep the original transition)
+    hiro_candidates: int = checked(10, Range(2, integer=True))  # the original and achieved goal
     huber: bool = True
     normalize_obs: bool = True  # running mean / std of observations at both levels' inputs
-    worker_obs_size: int = 0  # the worker sees obs[:n] (0: all); ant tasks: 29, the ant's state
+    worker_obs_size: int = checked(0, NON_NEGATIVE_INT)  # worker sees obs[:n] (0: all); ant: 29
     frozen_worker: str = ""  # a hierarchy run folder: its final worker is loaded and not trained
-    frozen_worker_seed: int = 0  # which seed of that run (Ch. 4.5.5 worker transfer)
-    actor_hidden: tuple[int, ...] = (256, 256)
-    critic_hidden: tuple[int, ...] = (256, 256)
-    activation: str = "relu"
+    frozen_worker_seed: int = checked(0, NON_NEGATIVE_INT)  # that run's seed (Ch. 4.5.5)
+    actor_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
+    critic_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
+    activation: nets.Activation = "relu"
 
-    def __post_init__(self):
-        if self.variant not in VARIANTS:
-            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+    def check(self) -> None:
+        super().check()
         if self.dynamic_lambda and self.variant != "cher":
-            raise ValueError("dynamic_lambda needs variant = 'cher'")
-        for name in ("num_envs", "steps_per_iter", "meta_period", "batch_size", "policy_delay",
-                     "manager_critic_period", "manager_actor_period", "buffer_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.hiro_candidates < 2:
-            raise ValueError("hiro_candidates must be at least 2 (original and achieved goal)")
+            raise ValidationError(f"dynamic_lambda needs variant = 'cher', got variant = "
+                                  f"{self.variant!r}")
         unit = self.manager_actor_period
         for name in ("meta_period", "manager_critic_period", "policy_delay"):
             if unit % getattr(self, name):
-                raise ValueError(f"manager_actor_period ({unit}) must be a multiple of {name} "
-                                 f"({getattr(self, name)})")
+                raise fail("manager_actor_period", unit,
+                           f"a multiple of {name} = {getattr(self, name)}")
         if self.steps_per_iter % unit:
-            raise ValueError(f"steps_per_iter ({self.steps_per_iter}) must be a multiple of "
-                             f"manager_actor_period ({unit})")
+            raise fail("steps_per_iter", self.steps_per_iter,
+                       f"a multiple of manager_actor_period = {unit}")
         if self.capacity < self.num_envs * unit // self.meta_period:
-            raise ValueError("buffer_size is smaller than one unit of collected meta-periods")
-        if self.worker_obs_size < 0 or self.frozen_worker_seed < 0:
-            raise ValueError("worker_obs_size and frozen_worker_seed must be non-negative")
+            raise fail("buffer_size", self.buffer_size,
+                       f">= num_envs * manager_actor_period = {self.num_envs * unit} worker "
+                       "steps (one unit of collected meta-periods)")
 
     @property
     def capacity(self) -> int:

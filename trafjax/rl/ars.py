@@ -29,7 +29,6 @@ from trafjax.rl import networks as nets
 from trafjax.rl.es import (
     PopulationBudget,
     antithetic_members,
-    check_population,
     evaluate_population,
     merge_perturbed_obs,
     population_keys,
@@ -37,24 +36,26 @@ from trafjax.rl.es import (
 )
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
+from trafjax.validation import POSITIVE, POSITIVE_INT, checked, fail
 
 
 @dataclasses.dataclass(frozen=True)
 class ARSConfig(PopulationBudget):
-    num_iterations: int = 500
-    num_directions: int = 25  # 2 x 25 = 50 rollouts per iteration (Ch. 3.3)
-    top_b: int = 25  # directions used per update, <= num_directions
-    episodes_per_member: int = 1
-    episode_length: int = 3000  # control steps per episode (ring-v0: its horizon)
-    nu: float = 0.02  # exploration noise std on M
-    lr: float = 0.02  # step size alpha
+    """ARS settings, each with its valid range (checked on construction); floats are traced."""
+
+    num_iterations: int = checked(500, POSITIVE_INT)
+    num_directions: int = checked(25, POSITIVE_INT)  # 2 x 25 = 50 rollouts per iteration (Ch. 3.3)
+    top_b: int = checked(25, POSITIVE_INT)  # directions used per update, <= num_directions
+    episodes_per_member: int = checked(1, POSITIVE_INT)
+    episode_length: int = checked(3000, POSITIVE_INT, "steps")  # ring-v0: its horizon
+    nu: float = checked(0.02, POSITIVE)  # exploration noise std on M
+    lr: float = checked(0.02, POSITIVE)  # step size alpha
     normalize_obs: bool = True
 
-    def __post_init__(self):
-        check_population(self.num_directions, self.episodes_per_member, self.episode_length)
-        if not 1 <= self.top_b <= self.num_directions:
-            raise ValueError(f"top_b must be in [1, num_directions={self.num_directions}], "
-                             f"got {self.top_b}")
+    def check(self) -> None:
+        super().check()
+        if self.top_b > self.num_directions:
+            raise fail("top_b", self.top_b, f"<= num_directions = {self.num_directions}")
 
 
 @struct.dataclass

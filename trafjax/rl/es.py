@@ -29,14 +29,15 @@ from jax.flatten_util import ravel_pytree
 
 from trafjax.rl import networks as nets
 from trafjax.rl.normalize import RunningStats
-from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
+from trafjax.rl.trainer import AlgorithmConfig, Trainer, check_config_type, hyperparameters
+from trafjax.validation import NON_NEGATIVE, POSITIVE, POSITIVE_INT, checked
 
 OUT_INIT_SCALE = 0.01
 """Orthogonal-init gain of the policy's last layer: the initial policy acts close to zero (the
 box centre), as with the small-variance output initialisation of Salimans et al."""
 
 
-class PopulationBudget:
+class PopulationBudget(AlgorithmConfig):
     """Mixin for population configs (``num_directions`` antithetic pairs, ``episodes_per_member``
     episodes of ``episode_length`` steps): env steps per iteration."""
 
@@ -48,20 +49,18 @@ class PopulationBudget:
 
 @dataclasses.dataclass(frozen=True)
 class ESConfig(PopulationBudget):
-    num_iterations: int = 500
-    num_directions: int = 25  # antithetic pairs: 2 x 25 = 50 rollouts per iteration (Ch. 3.3)
-    episodes_per_member: int = 1
-    episode_length: int = 3000  # control steps per episode (ring-v0: its horizon)
-    sigma: float = 0.02  # parameter noise std
-    lr: float = 0.01  # Adam step size
-    l2_coef: float = 0.005  # weight decay coefficient (added to the descent direction)
-    hidden: tuple[int, ...] = (100, 50, 25)
-    activation: str = "tanh"
+    """ES settings, each with its valid range (checked on construction); floats are traced."""
+
+    num_iterations: int = checked(500, POSITIVE_INT)
+    num_directions: int = checked(25, POSITIVE_INT)  # antithetic pairs: 2 x 25 rollouts (Ch. 3.3)
+    episodes_per_member: int = checked(1, POSITIVE_INT)
+    episode_length: int = checked(3000, POSITIVE_INT, "steps")  # ring-v0: its horizon
+    sigma: float = checked(0.02, POSITIVE)  # parameter noise std
+    lr: float = checked(0.01, POSITIVE)  # Adam step size
+    l2_coef: float = checked(0.005, NON_NEGATIVE)  # weight decay (added to the descent direction)
+    hidden: tuple[int, ...] = checked((100, 50, 25), POSITIVE_INT, "units")
+    activation: nets.Activation = "tanh"
     normalize_obs: bool = True
-
-    def __post_init__(self):
-        check_population(self.num_directions, self.episodes_per_member, self.episode_length)
-
 
 
 @struct.dataclass
@@ -75,14 +74,6 @@ class ESState:
 
 
 # --- population pieces shared with ARS -------------------------------------------------------
-
-
-def check_population(num_directions: int, episodes_per_member: int, episode_length: int):
-    for name, value in (("num_directions", num_directions),
-                        ("episodes_per_member", episodes_per_member),
-                        ("episode_length", episode_length)):
-        if value < 1:
-            raise ValueError(f"{name} must be >= 1, got {value}")
 
 
 def population_steps(num_directions: int, episodes_per_member: int, episode_length: int) -> int:

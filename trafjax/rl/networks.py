@@ -6,14 +6,18 @@ Box [low, high]; policies work in [-1, 1] and ``scale_action`` maps to the box.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Literal
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "elu": nn.elu}
+Activation = Literal["tanh", "relu", "elu"]
+"""The hidden-layer nonlinearities a config may name: the keys of ``ACTIVATIONS``."""
+
+ACTIVATIONS: dict[Activation, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "elu": nn.elu}
 
 
 def orthogonal(scale: float = 1.0):
@@ -49,7 +53,7 @@ class MLP(nn.Module):
 
     hidden: Sequence[int]
     out: int
-    activation: str = "tanh"
+    activation: Activation = "tanh"
     out_scale: float = 1.0  # orthogonal init gain of the last layer
 
     @nn.compact
@@ -67,7 +71,7 @@ class GaussianPolicy(nn.Module):
 
     hidden: Sequence[int]
     act_dim: int
-    activation: str = "tanh"
+    activation: Activation = "tanh"
     init_log_std: float = 0.0
 
     @nn.compact
@@ -83,7 +87,7 @@ class DeterministicPolicy(nn.Module):
 
     hidden: Sequence[int]
     act_dim: int
-    activation: str = "relu"
+    activation: Activation = "relu"
 
     @nn.compact
     def __call__(self, obs):
@@ -94,7 +98,7 @@ class ValueNet(nn.Module):
     """V(obs), a scalar per observation."""
 
     hidden: Sequence[int]
-    activation: str = "tanh"
+    activation: Activation = "tanh"
 
     @nn.compact
     def __call__(self, obs):
@@ -105,7 +109,7 @@ class QNet(nn.Module):
     """Q(obs, action), a scalar per pair."""
 
     hidden: Sequence[int]
-    activation: str = "relu"
+    activation: Activation = "relu"
 
     @nn.compact
     def __call__(self, obs, action):

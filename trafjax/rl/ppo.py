@@ -20,32 +20,46 @@ from trafjax.rl import networks as nets
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.rollout import collect, mean_episode_return, training_env
 from trafjax.rl.trainer import RolloutBudget, Trainer, check_config_type, hyperparameters
+from trafjax.validation import (
+    FINITE,
+    FRACTION,
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_INT,
+    checked,
+    fail,
+)
 
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig(RolloutBudget):
-    total_steps: int = 3_000_000  # env steps over all envs
-    num_envs: int = 32
-    num_steps: int = 375  # steps per env per iteration
-    num_epochs: int = 10
-    num_minibatches: int = 8
-    gamma: float = 0.999
-    gae_lambda: float = 0.97
-    clip_eps: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    lr: float = 5e-4
-    max_grad_norm: float = 0.5
-    reward_scale: float = 0.01  # rewards are multiplied by this for the value targets
-    init_log_std: float = -0.5
-    policy_hidden: tuple[int, ...] = (100, 50, 25)
-    value_hidden: tuple[int, ...] = (256, 256)
-    activation: str = "tanh"
+    """PPO settings, each with its valid range; floats are traced hyperparameters, the rest is
+    static. Checked on construction (``trafjax.validation``)."""
+
+    total_steps: int = checked(3_000_000, POSITIVE_INT, "env steps")  # over all envs
+    num_envs: int = checked(32, POSITIVE_INT)
+    num_steps: int = checked(375, POSITIVE_INT, "steps per env")  # per iteration
+    num_epochs: int = checked(10, POSITIVE_INT)
+    num_minibatches: int = checked(8, POSITIVE_INT)  # per epoch
+    gamma: float = checked(0.999, FRACTION)  # discount per env step (1: undiscounted)
+    gae_lambda: float = checked(0.97, FRACTION)
+    clip_eps: float = checked(0.2, POSITIVE)  # the ratio is clipped to [1 - eps, 1 + eps]
+    ent_coef: float = checked(0.0, NON_NEGATIVE)
+    vf_coef: float = checked(0.5, POSITIVE)
+    lr: float = checked(5e-4, POSITIVE)
+    max_grad_norm: float = checked(0.5, POSITIVE)
+    reward_scale: float = checked(0.01, POSITIVE)  # rewards are multiplied by this for the targets
+    init_log_std: float = checked(-0.5, FINITE)  # of the raw action in [-1, 1]
+    policy_hidden: tuple[int, ...] = checked((100, 50, 25), POSITIVE_INT, "units")
+    value_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
+    activation: nets.Activation = "tanh"
     normalize_obs: bool = True
 
-    def __post_init__(self):
-        if self.num_envs * self.num_steps % self.num_minibatches:
-            raise ValueError("num_envs * num_steps must be divisible by num_minibatches")
+    def check(self) -> None:
+        super().check()
+        if self.steps_per_iteration % self.num_minibatches:
+            raise fail("num_minibatches", self.num_minibatches,
+                       f"a divisor of num_envs * num_steps = {self.steps_per_iteration}")
 
 
 @struct.dataclass

@@ -45,48 +45,63 @@ from trafjax.rl import replay
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.rollout import collect, mean_episode_return, training_env
 from trafjax.rl.trainer import StepBudget, Trainer, check_config_type, hyperparameters
+from trafjax.validation import (
+    FRACTION,
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    POSITIVE_INT,
+    Range,
+    checked,
+    fail,
+)
 
 NUM_CRITICS = 2
 
 
+POLYAK_RATE = Range(0.0, 1.0, low_open=True)
+"""Target-network Polyak rate: 1 copies the online networks, 0 would never move the targets."""
+
+
 @dataclasses.dataclass(frozen=True)
 class TD3Config(StepBudget):
-    """TD3 settings; defaults are those of TD3 as used for CHER (parameters.md), with one
-    gradient step per env step. Floats are traced hyperparameters; the rest is static."""
+    """TD3 settings, each with its valid range (checked on construction); defaults are those of
+    TD3 as used for CHER (parameters.md), with one gradient step per env step. Floats are traced
+    hyperparameters; the rest is static. Noise scales are in half-ranges of the action box."""
 
-    total_steps: int = 1_000_000  # env steps over all envs (rounded down to whole iterations)
-    num_envs: int = 1
-    steps_per_iter: int = 1_000  # steps of each env per iteration
-    train_freq: int = 1  # steps of each env between gradient phases
-    gradient_steps: int = 1  # gradient steps per phase (of num_envs * train_freq env steps)
-    random_steps: int = 10_000  # env steps (all envs) of uniform random actions before updates
-    buffer_size: int = 200_000
-    batch_size: int = 128
-    gamma: float = 0.99
-    tau: float = 5e-3  # Polyak rate of the target networks
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    policy_delay: int = 2  # critic updates per actor and target update
-    target_noise: float = 0.2  # target policy smoothing std, in half-ranges of the action box
-    target_noise_clip: float = 0.5  # in half-ranges
-    exploration_noise: float = 0.1  # Gaussian std, in half-ranges
-    reward_scale: float = 1.0  # rewards are multiplied by this for the TD targets
+    total_steps: int = checked(1_000_000, POSITIVE_INT, "env steps")  # all envs, whole iterations
+    num_envs: int = checked(1, POSITIVE_INT)
+    steps_per_iter: int = checked(1_000, POSITIVE_INT, "steps per env")  # per iteration
+    train_freq: int = checked(1, POSITIVE_INT, "steps per env")  # between gradient phases
+    gradient_steps: int = checked(1, POSITIVE_INT)  # per phase (num_envs * train_freq env steps)
+    random_steps: int = checked(10_000, NON_NEGATIVE_INT, "env steps")  # uniform actions first
+    buffer_size: int = checked(200_000, POSITIVE_INT, "transitions")
+    batch_size: int = checked(128, POSITIVE_INT, "transitions")
+    gamma: float = checked(0.99, FRACTION)
+    tau: float = checked(5e-3, POLYAK_RATE)
+    actor_lr: float = checked(3e-4, POSITIVE)
+    critic_lr: float = checked(3e-4, POSITIVE)
+    policy_delay: int = checked(2, POSITIVE_INT)  # critic updates per actor and target update
+    target_noise: float = checked(0.2, NON_NEGATIVE)  # target policy smoothing std (0: none)
+    target_noise_clip: float = checked(0.5, NON_NEGATIVE)
+    exploration_noise: float = checked(0.1, NON_NEGATIVE)  # Gaussian std
+    reward_scale: float = checked(1.0, POSITIVE)  # rewards are multiplied by this for the targets
     huber: bool = True  # Huber (delta 1) critic loss, else squared error
-    actor_hidden: tuple[int, ...] = (256, 256)
-    critic_hidden: tuple[int, ...] = (256, 256)
-    activation: str = "relu"
+    actor_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
+    critic_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
+    activation: nets.Activation = "relu"
     normalize_obs: bool = False
 
-    def __post_init__(self):
-        for name in ("num_envs", "steps_per_iter", "train_freq", "gradient_steps", "batch_size",
-                     "policy_delay", "buffer_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+    def check(self) -> None:
+        super().check()
         if self.steps_per_iter % self.unit_steps:
-            raise ValueError(f"steps_per_iter ({self.steps_per_iter}) must be a multiple of "
-                             f"{self.unit_steps} (train_freq times the phases per policy delay)")
+            raise fail("steps_per_iter", self.steps_per_iter,
+                       f"a multiple of {self.unit_steps} (train_freq times the phases per "
+                       "policy_delay)")
         if self.num_envs * self.unit_steps > self.buffer_size:
-            raise ValueError("buffer_size is smaller than one unit of collected transitions")
+            raise fail("buffer_size", self.buffer_size,
+                       f">= one unit of collected transitions, num_envs * {self.unit_steps} = "
+                       f"{self.num_envs * self.unit_steps}")
 
     @property
     def _phases_per_unit(self) -> int:

@@ -23,6 +23,7 @@ and checkpoints in between.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -30,6 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from trafjax.envs.base import SYNC_AXIS
+from trafjax.validation import Validated, fail, validate
 
 
 def hyperparameters(config) -> dict[str, jnp.ndarray]:
@@ -112,22 +114,61 @@ def policy_episode(env, params, policy, key, record: Callable[[EpisodeStep], Any
     return out, state
 
 
-class StepBudget:
+class AlgorithmConfig(Validated):
+    """Mixin of the algorithms' frozen config dataclasses: construction validates them once
+    (``validate``: every ``checked`` field's declared range, then ``check``), outside ``jit``."""
+
+    def __post_init__(self):
+        validate(self)
+
+    def check(self) -> None:
+        """Fields typed as a ``Literal`` hold one of its values; subclasses add their cross-field
+        rules after ``super().check()``."""
+        check_choices(self)
+
+
+def check_choices(config) -> None:
+    """Raise ``ValidationError`` for the first ``Literal``-typed field of the dataclass
+    ``config`` whose value is not one of the Literal's values."""
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        if typing.get_origin(hints[f.name]) is typing.Literal:
+            choices = typing.get_args(hints[f.name])
+            value = getattr(config, f.name)
+            if not any(type(value) is type(c) and value == c for c in choices):
+                raise fail(f.name, value, "one of " + ", ".join(map(repr, choices)))
+
+
+class StepBudget(AlgorithmConfig):
     """Mixin for off-policy configs with ``total_steps``, ``num_envs`` and ``steps_per_iter``
-    (steps of each env per iteration)."""
+    (steps of each env per iteration); ``total_steps`` must cover at least one iteration."""
+
+    per_env_steps_field = "steps_per_iter"  # the field that sets steps of each env, for messages
 
     @property
     def steps_per_iteration(self) -> int:
+        """Env steps (all envs) per iteration."""
         return self.num_envs * self.steps_per_iter
 
     @property
     def num_iterations(self) -> int:
-        return max(1, self.total_steps // self.steps_per_iteration)
+        """Whole iterations in ``total_steps`` (rounded down)."""
+        return self.total_steps // self.steps_per_iteration
+
+    def check(self) -> None:
+        super().check()
+        if self.total_steps < self.steps_per_iteration:
+            raise fail("total_steps", self.total_steps,
+                       f"at least one iteration: num_envs * {self.per_env_steps_field} = "
+                       f"{self.num_envs} * {self.steps_per_iter} = {self.steps_per_iteration} "
+                       "env steps")
 
 
 class RolloutBudget(StepBudget):
     """Mixin for on-policy configs with ``total_steps``, ``num_envs`` and ``num_steps`` (steps of
     each env per iteration)."""
+
+    per_env_steps_field = "num_steps"
 
     @property
     def steps_per_iter(self) -> int:

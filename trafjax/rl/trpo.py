@@ -25,7 +25,7 @@ are traced hyperparameters (``trainer.init(key, hparams)``).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -39,41 +39,57 @@ from trafjax.rl.normalize import RunningStats
 from trafjax.rl.ppo import gae
 from trafjax.rl.rollout import collect, mean_episode_return, training_env
 from trafjax.rl.trainer import RolloutBudget, Trainer, check_config_type, hyperparameters
+from trafjax.validation import (
+    FINITE,
+    FRACTION,
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_INT,
+    Range,
+    checked,
+    fail,
+)
 
-BASELINES = ("linear", "value")
+Baseline = Literal["linear", "value"]
+"""``linear``: rllab's feature baseline; ``value``: an MLP (``trafjax.rl.baseline``)."""
+
+BACKTRACK_COEFF = Range(0.0, 1.0, low_open=True, high_open=True)
+"""Each backtracking try shrinks the step by this factor (1 would retry the same step, 0 a null
+one)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class TRPOConfig(RolloutBudget):
-    """Static sizes and options, and the float hyperparameters (traced); KL in nats per sample,
-    steps in env steps."""
+    """Static sizes and options, and the float hyperparameters (traced), each with its valid
+    range (checked on construction); KL in nats per sample, steps in env steps."""
 
-    total_steps: int = 6_000_000  # env steps over all envs (thesis Ch. 3: 6 M samples)
-    num_envs: int = 20
-    num_steps: int = 3000  # steps per env per iteration: whole ring-v0 episodes, as rllab
-    gamma: float = 0.999
-    gae_lambda: float = 1.0  # 1.0: plain returns-to-go (rllab's TRPO); 0.97 is the usual GAE
-    max_kl: float = 0.01  # the trust region: mean KL(old || new) per step
-    cg_iters: int = 10
-    cg_damping: float = 0.1  # added to the Fisher-vector product: (F + damping I) v
-    fisher_subsample: int = 5  # F from every n-th sample (OpenAI baselines: 5; rllab: 1)
-    backtrack_coeff: float = 0.8
-    backtrack_iters: int = 10
-    init_log_std: float = 0.0  # rllab's init_std 1
-    policy_hidden: tuple[int, ...] = (32, 32, 32)
-    activation: str = "tanh"
-    baseline: str = "linear"  # "linear" (rllab's feature baseline) or "value" (an MLP)
-    value_hidden: tuple[int, ...] = (64, 64)
-    value_lr: float = 1e-3
-    value_epochs: int = 5
-    value_minibatches: int = 8
+    total_steps: int = checked(6_000_000, POSITIVE_INT, "env steps")  # thesis Ch. 3: 6 M samples
+    num_envs: int = checked(20, POSITIVE_INT)
+    num_steps: int = checked(3000, POSITIVE_INT, "steps per env")  # whole ring-v0 episodes
+    gamma: float = checked(0.999, FRACTION)  # discount per env step (1: undiscounted)
+    gae_lambda: float = checked(1.0, FRACTION)  # 1: plain returns-to-go (rllab); 0.97 usual GAE
+    max_kl: float = checked(0.01, POSITIVE, "nats")  # the trust region: mean KL(old || new)
+    cg_iters: int = checked(10, POSITIVE_INT)
+    cg_damping: float = checked(0.1, NON_NEGATIVE)  # (F + damping I) v; 0: the plain Fisher
+    fisher_subsample: int = checked(5, POSITIVE_INT)  # F from every n-th sample (baselines 5)
+    backtrack_coeff: float = checked(0.8, BACKTRACK_COEFF)
+    backtrack_iters: int = checked(10, POSITIVE_INT)
+    init_log_std: float = checked(0.0, FINITE)  # rllab's init_std 1
+    policy_hidden: tuple[int, ...] = checked((32, 32, 32), POSITIVE_INT, "units")
+    activation: nets.Activation = "tanh"
+    baseline: Baseline = "linear"
+    value_hidden: tuple[int, ...] = checked((64, 64), POSITIVE_INT, "units")
+    value_lr: float = checked(1e-3, POSITIVE)
+    value_epochs: int = checked(5, POSITIVE_INT)
+    value_minibatches: int = checked(8, POSITIVE_INT)
     normalize_obs: bool = False
 
-    def __post_init__(self):
-        if self.baseline not in BASELINES:
-            raise ValueError(f"baseline must be one of {BASELINES}, got {self.baseline!r}")
+    def check(self) -> None:
+        super().check()
         if self.baseline == "value" and self.steps_per_iteration % self.value_minibatches:
-            raise ValueError("num_envs * num_steps must be divisible by value_minibatches")
+            raise fail("value_minibatches", self.value_minibatches,
+                       f"a divisor of num_envs * num_steps = {self.steps_per_iteration} "
+                       "(baseline = 'value')")
 
 
 @struct.dataclass
