@@ -44,7 +44,8 @@ def test_evaluate_json_keys_and_uniform_flow_speed(capsys):
     assert rc == 0
     (row,) = json.loads(capsys.readouterr().out)
     assert set(row) == {"length", "controller", "mean_speed", "uniform_flow_speed", "mpg",
-                        "mean_abs_accel", "collisions"}
+                        "mean_abs_accel", "collisions", "numerically_invalid_episodes"}
+    assert row["numerically_invalid_episodes"] == 0
     assert row["length"] == 260 and row["controller"] == "follower_stopper"
     assert row["uniform_flow_speed"] == pytest.approx(4.816, abs=0.01)
     # calibrated at 260 m, FollowerStopper holds the uniform flow there

@@ -33,7 +33,8 @@ def test_gymnasium_make_after_import():
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert obs in env.observation_space
     assert isinstance(reward, float) and terminated is False and truncated is False
-    assert set(info) == {"mean_speed", "ring_length", "collisions"}
+    assert set(info) == {"mean_speed", "ring_length", "collisions", "numerically_invalid",
+                         "invalid_actions"}
     assert all(np.isscalar(v) for v in info.values())
 
 

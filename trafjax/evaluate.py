@@ -7,7 +7,10 @@ the horizon with the controller) and reports, averaged over seeds: the mean spee
 over the last 100 s, the uniform-flow speed v*(L) solved from the IDM parameters, MPG (RAV4 v2,
 all vehicles, same window), mean |acceleration| (same window) and collisions (whole episode).
 FollowerStopper's desired speed U is v*(L_cal) of ``--calibration-length`` (260 m by default),
-as the thesis calibrated the hand-crafted controllers to one density.
+as the thesis calibrated the hand-crafted controllers to one density. Episodes whose traffic
+state became non-finite are counted per length (``numerically_invalid_episodes``), never folded
+into the collision count; bad lengths (negative, NaN, too short for the vehicles) are refused with
+one line and exit status 2.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -27,6 +31,7 @@ from trafjax.envs.ring import RingEnv, RingParams
 from trafjax.rl.trainer import policy_episode
 from trafjax.sim import energy, metrics, models, plot, scenarios
 from trafjax.sim.step import Frame
+from trafjax.validation import ValidationError
 
 CONTROLLERS = ("human", "follower_stopper", "pi_saturation")
 FS_VARIANTS = {
@@ -80,6 +85,7 @@ def episode_metrics(env: RingEnv, params: RingParams, frames: Frame) -> dict:
         "mpg": energy.mpg(energy.RAV4_V2, frames.speed, frames.accel, dt, act),
         "mean_abs_accel": metrics.mean_abs_accel(frames.accel, act),
         "collisions": jnp.sum(frames.collided),
+        "numerically_invalid": jnp.any(frames.invalid),
     }
 
 
@@ -92,6 +98,8 @@ def evaluate_lengths(env: RingEnv, params: RingParams, lengths, seeds: int, key,
     every training seed's policy drives ``seeds`` episodes per length; the means are over all of
     them and ``per_seed_mean_speed`` lists each training seed's mean.
     """
+    for length in lengths:
+        env.check_params(params.replace(length_min=int(length), length_max=int(length)))
     lengths = jnp.asarray(lengths, jnp.int32)
 
     def one(length, k, state):
@@ -119,6 +127,7 @@ def evaluate_lengths(env: RingEnv, params: RingParams, lengths, seeds: int, key,
             "mpg": float(jnp.mean(per["mpg"][i])),
             "mean_abs_accel": float(jnp.mean(per["mean_abs_accel"][i])),
             "collisions": int(jnp.sum(per["collisions"][i])),
+            "numerically_invalid_episodes": int(jnp.sum(per["numerically_invalid"][i])),
         }
         if states is not None:
             row["per_seed_mean_speed"] = [float(x) for x in jnp.mean(per["mean_speed"][i], -1)]
@@ -148,6 +157,9 @@ def controller_env(env_name: str, controller: str, fs_variant: str, calibration_
                    **env_options):
     """The env with ``controller`` driving the AV, and params with U calibrated."""
     env, params = make(env_name, av_controller=controller, **env_options)
+    if not (math.isfinite(calibration_length) and calibration_length > 0):
+        raise ValidationError(f"--calibration-length {calibration_length}: must be a finite "
+                              "length > 0 m")
     fs = FS_VARIANTS[fs_variant]()
     u = uniform_flow_speed(env, params, calibration_length)
     return env, params.replace(sim=params.sim.replace(follower_stopper=fs.replace(U=u)))
@@ -190,20 +202,20 @@ def main(argv=None) -> int:
         parser.error(f"--env {args.env!r}: only ring-v0 is evaluated by length")
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
+    if not 0 <= args.seed < 2**31:
+        parser.error(f"--seed {args.seed}: must be in [0, 2^31)")
     try:
         lengths = parse_lengths(args.lengths)
-    except ValueError as err:
-        parser.error(str(err))
-    key = jax.random.PRNGKey(args.seed)
-    if args.run is not None:
-        try:
+        key = jax.random.PRNGKey(args.seed)
+        if args.run is not None:
             rows, label = evaluate_run(args.run, lengths, args.seeds, key)
-        except FileNotFoundError as err:
-            parser.error(str(err))
-    else:
-        env, params = controller_env(args.env, args.controller, args.fs_variant,
-                                     args.calibration_length)
-        rows, label = evaluate_lengths(env, params, lengths, args.seeds, key), args.controller
+        else:
+            env, params = controller_env(args.env, args.controller, args.fs_variant,
+                                         args.calibration_length)
+            rows = evaluate_lengths(env, params, lengths, args.seeds, key)
+            label = args.controller
+    except (ValueError, FileNotFoundError) as err:
+        parser.error(str(err))
     for row in rows:
         row["controller"] = label
     if args.json:

@@ -5,7 +5,10 @@
 
 Writes ``trajectory.npz`` (``time`` (T,), ``position``, ``speed``, ``accel``, ``lane``, ``active``,
 ``kind`` (T, N)), ``timespace.png``, ``speed.png`` and ``metrics.json`` into ``--out``, and prints
-the metrics (``--json`` for machine-readable output).
+the metrics (``--json`` for machine-readable output). Bad arguments (a NaN or negative length,
+more vehicles than fit, ``--dt 0``, a malformed trajectory, ``--out`` at a file or at earlier
+outputs without ``--overwrite``) are refused with one line and exit status 2 before anything runs;
+a simulation whose state became non-finite exits 1 (its outputs are kept for inspection).
 """
 
 from __future__ import annotations
@@ -20,11 +23,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from trafjax.fileio import atomic_path, write_text_atomic
 from trafjax.sim import energy, metrics, models, plot, scenarios
 from trafjax.sim.state import AV
 from trafjax.sim.step import rollout
 
 CONTROLLERS = ("human", "follower_stopper", "pi_saturation")
+OUTPUTS = ("trajectory.npz", "timespace.png", "speed.png", "metrics.json")
+MAX_SEED = 2**31
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,30 +59,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--throughput-at", type=float, default=None,
                    help="position (m) where throughput is counted (default: mid-road)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the outputs of an earlier simulation in --out")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     return p
 
 
+def given(value, default):
+    """``value`` unless it was not given (None): 0 is a value to check, not a default."""
+    return default if value is None else value
+
+
 def build_scenario(args):
-    """(scenario, params) from the parsed arguments."""
+    """(scenario, params) from the parsed arguments; a bad value is a ``ValueError`` (one line)
+    from the scenario's own checks."""
     sim_opts = {"noise_form": args.noise_form, "human_model": args.human_model,
                 "av_controller": args.av_controller if args.num_av else "human"}
     extra = {k: v for k, v in (("dt", args.dt), ("noise", args.noise)) if v is not None}
     if args.scenario == "ring":
-        scenario, params = scenarios.ring(args.vehicles or 22, args.num_av,
-                                          args.length or 260.0, **extra, **sim_opts)
+        scenario, params = scenarios.ring(given(args.vehicles, 22), args.num_av,
+                                          given(args.length, 260.0), **extra, **sim_opts)
     elif args.scenario == "open_road":
         sim_opts["av_controller"] = args.av_controller if args.av_fraction else "human"
-        scenario, params = scenarios.open_road(args.vehicles or 200, args.length or 2800.0,
+        scenario, params = scenarios.open_road(given(args.vehicles, 200),
+                                               given(args.length, 2800.0),
                                                inflow_rate=args.inflow,
                                                av_fraction=args.av_fraction, **extra, **sim_opts)
     else:
         if args.trajectory is None:
             raise ValueError("--scenario platoon needs --trajectory FOLDER (e.g. an I-24 drive)")
         trajectory = scenarios.load_i24_trajectory(args.trajectory)
-        scenario, params = scenarios.platoon(trajectory, args.vehicles or 250, args.num_av,
+        scenario, params = scenarios.platoon(trajectory, given(args.vehicles, 250), args.num_av,
                                              **extra, **sim_opts)
-    return scenario, with_av_speed(scenario, params, args.av_speed)
+    params = with_av_speed(scenario, params, args.av_speed)
+    scenario.check_params(params)
+    return scenario, params
+
+
+def check_arguments(args) -> None:
+    """Refuse arguments no scenario check covers: the step count, the seed, the output folder
+    (a file, or earlier outputs that ``--overwrite`` must allow replacing)."""
+    if args.steps < 1:
+        raise ValueError(f"--steps {args.steps}: must be >= 1")
+    if not 0 <= args.seed < MAX_SEED:
+        raise ValueError(f"--seed {args.seed}: must be in [0, 2^31)")
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out}: is a file, not a folder")
+    earlier = [name for name in OUTPUTS if (args.out / name).exists()]
+    if earlier and not args.overwrite:
+        raise ValueError(f"--out {args.out} already holds {', '.join(earlier)}; pass "
+                         "--overwrite to replace them or choose another folder")
 
 
 def with_av_speed(scenario, params, av_speed):
@@ -103,15 +135,32 @@ def summarize(frames, params, scenario, x_count) -> dict:
         "collisions": jnp.sum(frames.collided),
         "min_speed": jnp.min(jnp.where(act, frames.speed, jnp.inf)),
     }
-    return {k: float(v) for k, v in out.items()}
+    result = {k: float(v) for k, v in out.items()}
+    result["numerically_invalid"] = bool(jnp.any(frames.invalid))
+    return result
+
+
+def write_outputs(out: Path, frames, params, scenario_name: str, result: dict) -> None:
+    """``trajectory.npz``, the two figures and ``metrics.json``, each written atomically."""
+    out.mkdir(parents=True, exist_ok=True)
+    arrays = {k: np.asarray(getattr(frames, k)) for k in
+              ("time", "position", "speed", "accel", "lane", "active", "kind")}
+    with atomic_path(out / "trajectory.npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
+    ring_length = float(params.road.length) if scenario_name == "ring" else None
+    title = f"{scenario_name}: mean speed {result['mean_speed']:.2f} m/s"
+    plot.time_space_diagram(arrays["time"], arrays["position"], arrays["speed"], arrays["active"],
+                            ring_length=ring_length, title=title, path=out / "timespace.png")
+    plot.speed_plot(arrays["time"], arrays["speed"], arrays["active"],
+                    highlight=arrays["kind"][0] == AV, title=title, path=out / "speed.png")
+    write_text_atomic(out / "metrics.json", json.dumps(result, indent=2))
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.steps < 1:
-        parser.error("--steps must be >= 1")
     try:
+        check_arguments(args)
         scenario, params = build_scenario(args)
     except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))
@@ -119,22 +168,17 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     state = scenario.init(params, key)
     run = jax.jit(lambda p, s, k: rollout(scenario.sim, p, s, k, args.steps))
-    _, frames = jax.block_until_ready(run(params, state, key))
+    final, frames = jax.block_until_ready(run(params, state, key))
     wall = time.perf_counter() - start
     x_count = args.throughput_at if args.throughput_at is not None else 0.5 * params.road.length
     result = {"scenario": args.scenario, "steps": args.steps, "seed": args.seed,
               **summarize(frames, params, scenario, x_count), "wall_s": wall}
-    args.out.mkdir(parents=True, exist_ok=True)
-    arrays = {k: np.asarray(getattr(frames, k)) for k in
-              ("time", "position", "speed", "accel", "lane", "active", "kind")}
-    np.savez_compressed(args.out / "trajectory.npz", **arrays)
-    ring_length = float(params.road.length) if args.scenario == "ring" else None
-    title = f"{args.scenario}: mean speed {result['mean_speed']:.2f} m/s"
-    plot.time_space_diagram(arrays["time"], arrays["position"], arrays["speed"], arrays["active"],
-                            ring_length=ring_length, title=title, path=args.out / "timespace.png")
-    plot.speed_plot(arrays["time"], arrays["speed"], arrays["active"],
-                    highlight=arrays["kind"][0] == AV, title=title, path=args.out / "speed.png")
-    (args.out / "metrics.json").write_text(json.dumps(result, indent=2))
+    write_outputs(args.out, frames, params, args.scenario, result)
+    if result["numerically_invalid"]:
+        print(f"error: the simulation became numerically invalid at t = "
+              f"{first_invalid_time(frames):.1f} s (a non-finite position or speed); its "
+              f"metrics are not results (written to {args.out} for inspection)", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(result))
     else:
@@ -142,6 +186,12 @@ def main(argv=None) -> int:
             print(f"{k:>22}: {v:.4g}" if isinstance(v, float) else f"{k:>22}: {v}")
         print(f"{'written':>22}: {args.out}/trajectory.npz, timespace.png, speed.png")
     return 0
+
+
+def first_invalid_time(frames) -> float:
+    """Time (s) of the first recorded step whose state is numerically invalid."""
+    invalid = np.asarray(frames.invalid)
+    return float(np.asarray(frames.time)[np.argmax(invalid)])
 
 
 if __name__ == "__main__":

@@ -68,6 +68,7 @@ class Range:
 
 POSITIVE = Range(0.0, low_open=True)
 NON_NEGATIVE = Range(0.0)
+NEGATIVE = Range(high=0.0, high_open=True)
 FRACTION = Range(0.0, 1.0)
 POSITIVE_INT = Range(1, integer=True)
 NON_NEGATIVE_INT = Range(0, integer=True)

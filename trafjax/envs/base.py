@@ -20,6 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from trafjax.validation import validate
+
 
 @dataclasses.dataclass(frozen=True)
 class Box:
@@ -51,6 +53,22 @@ class Box:
         return gymnasium.spaces.Box(low=low, high=high, shape=self.shape, dtype=self.dtype)
 
 
+def finite_action(action, low, high):
+    """The env-boundary rule for actions: ``action`` clipped to [low, high] with every non-finite
+    entry replaced (NaN -> 0, +inf -> high, -inf -> low), so a bad action can never poison the
+    traffic state. -> (sanitised float32 action, number of non-finite entries as int32)."""
+    action = jnp.asarray(action, jnp.float32)
+    bad = jnp.sum(~jnp.isfinite(action), dtype=jnp.int32)
+    clean = jnp.where(jnp.isnan(action), 0.0, action)
+    return jnp.clip(clean, low, high), bad
+
+
+def invalid_outcome(invalid, obs, reward):
+    """A numerically invalid traffic state ends the episode: zero observation and reward, so no
+    NaN reaches a learner. -> (obs, reward)."""
+    return jnp.where(invalid, 0.0, obs), jnp.where(invalid, 0.0, reward)
+
+
 class Env:
     """Base class of functional environments; subclasses are frozen dataclasses."""
 
@@ -74,6 +92,12 @@ class Env:
     def action_space(self, params) -> Box:
         """Space of one action; built from concrete params, outside ``jit``."""
         raise NotImplementedError
+
+    def check_params(self, params) -> None:
+        """Refuse ``params`` this env cannot run, with one line (``ValidationError``): fields
+        outside their declared ranges, and what an env adds (e.g. vehicles that do not fit on
+        the road). Called where params enter: ``make``, the runner, the Gymnasium adapter."""
+        validate(params)
 
     @property
     def unwrapped(self) -> Env:
@@ -104,6 +128,9 @@ class Wrapper(Env):
 
     def action_space(self, params) -> Box:
         return self.env.action_space(params)
+
+    def check_params(self, params) -> None:
+        self.env.check_params(params)
 
     @property
     def unwrapped(self) -> Env:

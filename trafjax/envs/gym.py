@@ -21,6 +21,7 @@ from gymnasium.vector.utils import batch_space
 
 from trafjax.envs.base import AutoReset, Env, Vmap
 from trafjax.envs.registry import REGISTRY, make
+from trafjax.validation import ValidationError
 
 NAMESPACE = "trafjax"
 
@@ -51,12 +52,24 @@ class _KeyStream:
         return key
 
 
+def finite_actions(action, shape) -> np.ndarray:
+    """``action`` as a float32 array of ``shape``; a ``ValueError`` (one line) if it has a NaN or
+    infinite entry, before anything reaches the traffic state."""
+    action = np.asarray(action, np.float32).reshape(shape)
+    if not np.all(np.isfinite(action)):
+        raise ValidationError(f"action {action.tolist()} has a non-finite entry; actions must "
+                              "be finite numbers")
+    return action
+
+
 class GymnasiumEnv(gymnasium.Env):
     """One functional env behind the ``gymnasium.Env`` interface (numpy in, numpy out).
 
     ``reset`` and ``step`` are jitted once here; ``params`` stay traced, so swapping
-    ``self.params`` for another value of the same structure does not recompile. Actions of the
-    right shape are cast to float32 and clipped by the env itself.
+    ``self.params`` for another value of the same structure does not recompile. ``params`` are
+    checked once (``env.check_params``). Actions of the right shape are cast to float32 and
+    clipped by the env itself; an action with a NaN or infinite entry is refused with a
+    ``ValueError`` (the functional API, inside ``jit``, sanitises and counts it instead).
     """
 
     metadata = {"render_modes": []}
@@ -64,6 +77,7 @@ class GymnasiumEnv(gymnasium.Env):
     def __init__(self, env: Env, params=None):
         self.env = env
         self.params = env.default_params() if params is None else params
+        env.check_params(self.params)
         self.observation_space = env.observation_space(self.params).to_gymnasium()
         self.action_space = env.action_space(self.params).to_gymnasium()
         self._reset = jax.jit(env.reset)
@@ -78,7 +92,7 @@ class GymnasiumEnv(gymnasium.Env):
         return np.asarray(obs, np.float32), {}
 
     def step(self, action):
-        action = np.asarray(action, np.float32).reshape(self.action_space.shape)
+        action = finite_actions(action, self.action_space.shape)
         obs, self._state, reward, terminated, truncated, info = self._step(
             self._keys.next(), self._state, action, self.params
         )
@@ -109,8 +123,11 @@ class GymnasiumVectorEnv(gymnasium.vector.VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, env: Env, params=None, num_envs: int = 1):
+        if not (isinstance(num_envs, int) and num_envs >= 1):
+            raise ValidationError(f"num_envs = {num_envs!r}: must be an integer >= 1")
         self.env = AutoReset(Vmap(env, num_envs))
         self.params = env.default_params() if params is None else params
+        env.check_params(self.params)
         self.num_envs = num_envs
         self.single_observation_space = env.observation_space(self.params).to_gymnasium()
         self.single_action_space = env.action_space(self.params).to_gymnasium()
@@ -128,7 +145,7 @@ class GymnasiumVectorEnv(gymnasium.vector.VectorEnv):
         return np.asarray(obs, np.float32), {}
 
     def step(self, actions):
-        actions = np.asarray(actions, np.float32).reshape(self.action_space.shape)
+        actions = finite_actions(actions, self.action_space.shape)
         obs, self._state, reward, terminated, truncated, info = self._step(
             self._keys.next(), self._state, actions, self.params
         )

@@ -12,12 +12,15 @@ recent frames flattened oldest first (newest frame last); at reset every frame e
 observation. The frame history is part of the env state (``frames``), so no ``FrameStack`` wrapper
 is needed (do not add one). Actions are in [-1, 1] and are scaled inside ``step`` by the AV
 acceleration bound (``SimParams.av_accel_max`` for a >= 0, ``-av_accel_min`` for a < 0; 0.5 m/s^2
-by default).
+by default). Bad input is handled as in ``ring-v0``: non-finite action entries are read by
+``envs.base.finite_action`` and counted in ``info["invalid_actions"]``; a numerically invalid
+traffic state terminates the episode with zero frames and reward (``info["numerically_invalid"]``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import typing
 from typing import Literal
 
 import jax
@@ -25,12 +28,24 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from trafjax.envs.base import Box, Env
-from trafjax.envs.ring import draw_ring_length
+from trafjax.envs.base import Box, Env, finite_action
+from trafjax.envs.ring import check_length_range, check_rings_fit, draw_ring_length
 from trafjax.sim import metrics
 from trafjax.sim.scenarios import Scenario, open_road, ring
 from trafjax.sim.state import AV, HUMAN, TrafficState
-from trafjax.sim.step import SimParams
+from trafjax.sim.step import MAX_DT, SimParams
+from trafjax.validation import (
+    FINITE,
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    POSITIVE_INT,
+    Range,
+    Validated,
+    checked,
+    fail,
+    validate,
+)
 
 NUM_FRAMES = 5
 RING_FEATURES = 5  # v_ego, v_lead, gap_lead, v_follow, gap_follow
@@ -40,9 +55,24 @@ RewardForm = Literal["n_mean_sq", "mean_sq"]
 
 
 def _scale_action(action, sim: SimParams):
-    """Map an action in [-1, 1] (clipped) to an acceleration in [av_accel_min, av_accel_max]."""
-    a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
-    return jnp.where(a >= 0.0, a * sim.av_accel_max, -a * sim.av_accel_min)
+    """Map an action in [-1, 1] (clipped; non-finite entries as ``finite_action`` reads them) to
+    an acceleration in [av_accel_min, av_accel_max]. -> (accel, number of non-finite entries)."""
+    a, bad = finite_action(action, -1.0, 1.0)
+    return jnp.where(a >= 0.0, a * sim.av_accel_max, -a * sim.av_accel_min), bad
+
+
+def _outcome(env, state, reward, info: dict, bad_actions):
+    """The end of an HRL env step: a collision or a numerically invalid state terminates (reward
+    0; an invalid state also zeroes the frames, so no NaN reaches a learner), the horizon
+    truncates. -> (obs, state, reward, terminated, truncated, info)."""
+    traffic = state.traffic
+    terminated = jnp.any(traffic.collided) | traffic.invalid
+    frames = jnp.where(traffic.invalid, 0.0, state.frames)
+    state = state.replace(frames=frames)
+    reward = jnp.where(terminated, 0.0, reward)
+    truncated = (state.t >= env.horizon) & ~terminated
+    info = {**info, "numerically_invalid": traffic.invalid, "invalid_actions": bad_actions}
+    return frames.reshape(-1), state, reward, terminated, truncated, info
 
 
 def _push_frame(frames, obs):
@@ -89,15 +119,25 @@ class GoalSpeedSpaces:
 
 
 @struct.dataclass
-class RingHRLParams:
+class RingHRLParams(Validated):
     """Traced constants of the HRL ring."""
 
     sim: SimParams
-    length_min: int = 220  # m, inclusive
-    length_max: int = 270  # m, inclusive
-    reward_scale: float = 0.1  # reward = reward_scale * n * mean(v)^2 (or without n)
-    goal_min: float = 0.0  # m/s, desired AV speed (absolute)
-    goal_max: float = 10.0  # m/s
+    length_min: int = checked(220, POSITIVE_INT, "m")  # inclusive
+    length_max: int = checked(270, POSITIVE_INT, "m")  # inclusive, >= length_min
+    reward_scale: float = checked(0.1, FINITE)  # reward = reward_scale * n * mean(v)^2 (or no n)
+    goal_min: float = checked(0.0, NON_NEGATIVE, "m/s")  # desired AV speed (absolute)
+    goal_max: float = checked(10.0, POSITIVE, "m/s")  # > goal_min
+
+    def check(self):
+        check_length_range(self)
+        check_goal_range(self)
+
+
+def check_goal_range(params) -> None:
+    """Refuse an empty goal range (``ValidationError``)."""
+    if not params.goal_max > params.goal_min:
+        raise fail("goal_max", params.goal_max, f"> goal_min = {params.goal_min:g} m/s")
 
 
 @struct.dataclass
@@ -125,21 +165,25 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
     collision gives reward 0 and terminates. Goal: desired AV speed in [0, 10] m/s.
     """
 
-    num_vehicles: int = 22
-    num_av: int = 1
-    warmup_steps: int = 500  # h-baselines; thesis Ch. 4 says 1500
-    horizon: int = 1500
-    dt: float = 0.2
+    num_vehicles: int = checked(22, POSITIVE_INT)
+    num_av: int = checked(1, POSITIVE_INT)  # <= num_vehicles
+    warmup_steps: int = checked(500, NON_NEGATIVE_INT)  # h-baselines; thesis Ch. 4 says 1500
+    horizon: int = checked(1500, POSITIVE_INT)
+    dt: float = checked(0.2, Range(0.0, MAX_DT, low_open=True), "s")
     reward_form: RewardForm = "n_mean_sq"
     noise_form: str = "sqrt_dt"
     av_controller: str = "external"  # "human": the all-human baseline (actions are ignored)
     name: str = "ring-hrl-v0"
 
     def __post_init__(self):
-        if not 1 <= self.num_av <= self.num_vehicles:
-            raise ValueError(f"num_av must be in [1, {self.num_vehicles}], got {self.num_av}")
-        if self.reward_form not in ("n_mean_sq", "mean_sq"):
-            raise ValueError(f"unknown reward_form {self.reward_form!r}; use n_mean_sq or mean_sq")
+        validate(self)
+        if not self.num_av <= self.num_vehicles:
+            raise fail("num_av", self.num_av, f"an integer in [1, {self.num_vehicles}]")
+        if self.reward_form not in typing.get_args(RewardForm):
+            raise fail("reward_form", self.reward_form, f"one of {typing.get_args(RewardForm)}")
+
+    def check_params(self, params: RingHRLParams) -> None:
+        check_rings_fit(self, params)
 
     def _build(self):
         return ring(
@@ -196,20 +240,17 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
 
     def step(self, key, state: RingHRLState, action, params: RingHRLParams):
         sim_params = self.sim_params(params, state.length)
-        command = _scale_action(jnp.reshape(action, (self.num_av,)), sim_params)
+        command, bad_actions = _scale_action(jnp.reshape(action, (self.num_av,)), sim_params)
         av_accel = jnp.zeros(self.num_vehicles).at[self.av_slots].set(command)
         traffic = self.scenario.sim.step(sim_params, state.traffic, key, av_accel)
         frames = _push_frame(state.frames, self.frame(traffic))
         state = state.replace(traffic=traffic, t=state.t + 1, frames=frames)
-        crashed = jnp.any(traffic.collided)
-        reward = jnp.where(crashed, 0.0, self.reward(params, traffic.speed))
-        truncated = (state.t >= self.horizon) & ~crashed
         info = {
             "mean_speed": metrics.mean_speed(traffic.speed, traffic.active),
             "ring_length": state.length,
             "collisions": traffic.num_collisions,
         }
-        return frames.reshape(-1), state, reward, crashed, truncated, info
+        return _outcome(self, state, self.reward(params, traffic.speed), info, bad_actions)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -218,14 +259,19 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
 
 
 @struct.dataclass
-class HighwayHRLParams:
+class HighwayHRLParams(Validated):
     """Traced constants of the HRL highway."""
 
     sim: SimParams
-    control_min: float = 500.0  # m, start of the reward (control) range
-    control_max: float = 2300.0  # m, end of the reward range
-    goal_min: float = 0.0  # m/s, desired AV speed
-    goal_max: float = 20.0  # m/s
+    control_min: float = checked(500.0, NON_NEGATIVE, "m")  # start of the reward (control) range
+    control_max: float = checked(2300.0, POSITIVE, "m")  # end of the reward range
+    goal_min: float = checked(0.0, NON_NEGATIVE, "m/s")  # desired AV speed
+    goal_max: float = checked(20.0, POSITIVE, "m/s")  # > goal_min
+
+    def check(self):
+        if not self.control_max > self.control_min:
+            raise fail("control_max", self.control_max, f"> control_min = {self.control_min:g} m")
+        check_goal_range(self)
 
 
 @struct.dataclass
@@ -255,18 +301,20 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
     and terminates. Goal: desired speeds of the 5 AV slots in [0, 20] m/s.
     """
 
-    num_slots: int = 200
-    num_controlled: int = 5
-    warmup_steps: int = 500  # 200 s: the first vehicles (24 m/s) are past the control range
-    horizon: int = 1500
-    dt: float = 0.4
+    num_slots: int = checked(200, POSITIVE_INT)
+    num_controlled: int = checked(5, POSITIVE_INT)  # <= num_slots
+    warmup_steps: int = checked(500, NON_NEGATIVE_INT)  # 200 s: first vehicles past the control
+    horizon: int = checked(1500, POSITIVE_INT)
+    dt: float = checked(0.4, Range(0.0, MAX_DT, low_open=True), "s")
     noise_form: str = "sqrt_dt"
     av_controller: str = "external"  # "human": the all-human baseline (actions are ignored)
     name: str = "highway-hrl-v0"
 
     def __post_init__(self):
-        if not 1 <= self.num_controlled <= self.num_slots:
-            raise ValueError(f"num_controlled must be in [1, {self.num_slots}]")
+        validate(self)
+        if not self.num_controlled <= self.num_slots:
+            raise fail("num_controlled", self.num_controlled,
+                       f"an integer in [1, {self.num_slots}]")
 
     def _build(self):
         return open_road(
@@ -328,7 +376,8 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
         before = state.traffic
         n = self.num_slots
         slots, valid = self.controlled(before)
-        command = _scale_action(jnp.reshape(action, (self.num_controlled,)), params.sim)
+        command, bad_actions = _scale_action(jnp.reshape(action, (self.num_controlled,)),
+                                             params.sim)
         # Only the controlled AVs are AVs for this step; the others drive as humans.
         is_ctrl = jnp.zeros(n, bool).at[slots].set(valid)
         av_accel = jnp.zeros(n).at[slots].set(jnp.where(valid, command, 0.0))
@@ -341,9 +390,6 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
         traffic = after.replace(kind=jnp.where(keep, AV, after.kind).astype(before.kind.dtype))
         frames = _push_frame(state.frames, self.frame(traffic))
         state = state.replace(traffic=traffic, t=state.t + 1, frames=frames)
-        crashed = jnp.any(traffic.collided)
-        reward = jnp.where(crashed, 0.0, self.reward(params, traffic))
-        truncated = (state.t >= self.horizon) & ~crashed
         info = {
             "mean_speed": metrics.mean_speed(traffic.speed, traffic.active),
             "num_vehicles": jnp.sum(traffic.active, dtype=jnp.int32),
@@ -352,4 +398,4 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
             "num_exited": traffic.num_exited,
             "collisions": traffic.num_collisions,
         }
-        return frames.reshape(-1), state, reward, crashed, truncated, info
+        return _outcome(self, state, self.reward(params, traffic), info, bad_actions)

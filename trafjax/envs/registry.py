@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 from trafjax.envs.base import Env
 from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
 from trafjax.envs.ring import RingEnv
+from trafjax.validation import ValidationError
 
 
 def _ant(class_name: str) -> Callable[..., Env]:
@@ -38,11 +40,25 @@ REGISTRY: dict[str, Callable[..., Env]] = {
 
 def make(name: str, **options):
     """Build a registered environment; ``options`` set its static fields (e.g.
-    ``make("ring-v0", av_controller="follower_stopper")``). Returns ``(env, default params)``."""
+    ``make("ring-v0", av_controller="follower_stopper")``). Returns ``(env, default params)``.
+
+    An unknown name or option, or an option outside its range (including options whose default
+    params cannot run, e.g. more vehicles than fit on the ring), is a one-line
+    ``ValidationError``."""
     if name not in REGISTRY:
-        raise ValueError(f"unknown environment {name!r}; available: {', '.join(sorted(REGISTRY))}")
-    env = REGISTRY[name](**options)
-    return env, env.default_params()
+        raise ValidationError(f"unknown environment {name!r}; available: "
+                              f"{', '.join(sorted(REGISTRY))}")
+    constructor = REGISTRY[name]
+    if dataclasses.is_dataclass(constructor):
+        known = {f.name for f in dataclasses.fields(constructor) if f.init and f.name != "name"}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValidationError(f"{name}: unknown option(s) {unknown}; options: "
+                                  f"{', '.join(sorted(known))}")
+    env = constructor(**options)
+    params = env.default_params()
+    env.check_params(params)
+    return env, params
 
 
 def registered() -> list[str]:

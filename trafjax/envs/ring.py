@@ -7,6 +7,12 @@ Observation per AV [v/15, (v_l - v)/15, ((x_l - x) mod L)/270]; action: AV accel
 [-1, 1] m/s^2; reward 0.2 mean(v) - 4 mean|a_AV| with a_AV the commanded AV accelerations (the
 clipped action, as in Flow: the applied acceleration would hide commands a stopped vehicle cannot
 follow); a collision terminates the episode with reward 0.
+
+Bad input: the params are checked by ``check_params`` (the vehicles must fit on the shortest
+ring); a non-finite action entry is read as 0 m/s^2 (NaN) or the bound (+-inf) and counted in
+``info["invalid_actions"]``; a numerically invalid traffic state (``TrafficState.invalid``)
+terminates the episode with a zero observation and reward 0, flagged by
+``info["numerically_invalid"]``.
 """
 
 from __future__ import annotations
@@ -18,24 +24,49 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from trafjax.envs.base import Box, Env
+from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
 from trafjax.sim import metrics
-from trafjax.sim.scenarios import Scenario, ring
+from trafjax.sim.scenarios import Scenario, check_ring_fits, ring
 from trafjax.sim.state import TrafficState
 from trafjax.sim.step import AVController, SimParams
+from trafjax.validation import (
+    FINITE,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    POSITIVE_INT,
+    Validated,
+    checked,
+    fail,
+    validate,
+)
 
 
 @struct.dataclass
-class RingParams:
+class RingParams(Validated):
     """Traced constants of the ring task."""
 
     sim: SimParams
-    length_min: int = 220  # m, inclusive
-    length_max: int = 270  # m, inclusive
-    obs_speed_scale: float = 15.0  # m/s
-    obs_length_scale: float = 270.0  # m
-    reward_speed: float = 0.2  # per m/s of mean speed
-    reward_accel: float = 4.0  # per m/s^2 of mean |AV acceleration|
+    length_min: int = checked(220, POSITIVE_INT, "m")  # inclusive
+    length_max: int = checked(270, POSITIVE_INT, "m")  # inclusive, >= length_min
+    obs_speed_scale: float = checked(15.0, POSITIVE, "m/s")
+    obs_length_scale: float = checked(270.0, POSITIVE, "m")
+    reward_speed: float = checked(0.2, FINITE)  # per m/s of mean speed
+    reward_accel: float = checked(4.0, FINITE)  # per m/s^2 of mean |AV acceleration|
+
+    def check(self):
+        check_length_range(self)
+
+
+def check_length_range(params) -> None:
+    """Refuse ring-length ranges with length_max < length_min (``ValidationError``)."""
+    if not params.length_max >= params.length_min:
+        raise fail("length_max", params.length_max, f">= length_min = {params.length_min}")
+
+
+def check_rings_fit(env, params) -> None:
+    """Refuse a ring env's params when ``env.num_vehicles`` do not fit on the shortest ring."""
+    validate(params)
+    check_ring_fits(env.num_vehicles, params.length_min, "length_min")
 
 
 @struct.dataclass
@@ -57,19 +88,23 @@ class RingEnv(Env):
     a built-in controller after the warm-up (the action is then ignored): this is how the
     hand-crafted controllers are evaluated on exactly the same task."""
 
-    num_vehicles: int = 22
-    num_av: int = 1
-    warmup_steps: int = 750
-    horizon: int = 3000
+    num_vehicles: int = checked(22, POSITIVE_INT)
+    num_av: int = checked(1, POSITIVE_INT)  # <= num_vehicles
+    warmup_steps: int = checked(750, NON_NEGATIVE_INT)
+    horizon: int = checked(3000, POSITIVE_INT)
     av_controller: AVController = "external"
     noise_form: str = "sqrt_dt"
     human_model: str = "idm"
-    pi_history_steps: int = 380
+    pi_history_steps: int = checked(380, POSITIVE_INT)
     name: str = "ring-v0"
 
     def __post_init__(self):
-        if not 1 <= self.num_av <= self.num_vehicles:
-            raise ValueError(f"num_av must be in [1, {self.num_vehicles}], got {self.num_av}")
+        validate(self)
+        if not self.num_av <= self.num_vehicles:
+            raise fail("num_av", self.num_av, f"an integer in [1, {self.num_vehicles}]")
+
+    def check_params(self, params: RingParams) -> None:
+        check_rings_fit(self, params)
 
     @property
     def scenario(self) -> Scenario:
@@ -125,20 +160,24 @@ class RingEnv(Env):
         sim_params = self.sim_params(params, state.length)
         sim = self.scenario.sim
         traffic = state.traffic
-        command = jnp.clip(jnp.asarray(action), sim_params.av_accel_min, sim_params.av_accel_max)
+        command, bad_actions = finite_action(action, sim_params.av_accel_min,
+                                             sim_params.av_accel_max)
         av_accel = jnp.zeros(self.num_vehicles).at[self.av_slots].set(command)
         traffic = sim.step(sim_params, traffic, key, av_accel)
         state = state.replace(traffic=traffic, t=state.t + 1)
-        crashed = jnp.any(traffic.collided)
+        terminated = jnp.any(traffic.collided) | traffic.invalid
         if self.av_controller != "external":  # built-in controllers: what they applied
             command = traffic.accel[self.av_slots]
         reward = (params.reward_speed * jnp.mean(traffic.speed)
                   - params.reward_accel * jnp.mean(jnp.abs(command)))
-        reward = jnp.where(crashed, 0.0, reward)
-        truncated = (state.t >= self.horizon) & ~crashed
+        obs, reward = invalid_outcome(traffic.invalid, self.observe(params, state),
+                                      jnp.where(terminated, 0.0, reward))
+        truncated = (state.t >= self.horizon) & ~terminated
         info = {
             "mean_speed": metrics.mean_speed(traffic.speed, traffic.active),
             "ring_length": state.length,
             "collisions": traffic.num_collisions,
+            "numerically_invalid": traffic.invalid,
+            "invalid_actions": bad_actions,
         }
-        return self.observe(params, state), state, reward, crashed, truncated, info
+        return obs, state, reward, terminated, truncated, info

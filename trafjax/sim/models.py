@@ -16,19 +16,21 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from trafjax.validation import NEGATIVE, NON_NEGATIVE, POSITIVE, Validated, checked, fail
+
 MIN_GAP = 1e-3  # m, gaps are floored here before any division (DESIGN principle 8)
 
 
 @struct.dataclass
-class IDMParams:
+class IDMParams(Validated):
     """Intelligent Driver Model (Treiber et al.; thesis Ch. 2.1). Defaults: Flow's ring."""
 
-    v0: float = 30.0  # desired speed, m/s
-    T: float = 1.0  # desired time headway, s
-    a: float = 1.0  # maximum acceleration, m/s^2
-    b: float = 1.5  # comfortable deceleration, m/s^2
-    delta: float = 4.0  # acceleration exponent
-    s0: float = 2.0  # jam distance, m
+    v0: float = checked(30.0, POSITIVE, "m/s")  # desired speed
+    T: float = checked(1.0, NON_NEGATIVE, "s")  # desired time headway
+    a: float = checked(1.0, POSITIVE, "m/s^2")  # maximum acceleration
+    b: float = checked(1.5, POSITIVE, "m/s^2")  # comfortable deceleration
+    delta: float = checked(4.0, POSITIVE)  # acceleration exponent
+    s0: float = checked(2.0, NON_NEGATIVE, "m")  # jam distance
 
 
 def idm_accel(p: IDMParams, v, v_lead, gap, dt=None):
@@ -43,14 +45,18 @@ def idm_accel(p: IDMParams, v, v_lead, gap, dt=None):
 
 
 @struct.dataclass
-class OVMParams:
+class OVMParams(Validated):
     """Optimal Velocity Model (Bando et al.) with a relative-velocity term. Defaults: Flow."""
 
-    v0: float = 30.0  # maximum speed v_max, m/s
-    alpha: float = 1.0  # gain on V(h) - v, 1/s
-    beta: float = 1.0  # gain on v_lead - v, 1/s
-    h_st: float = 2.0  # stopping headway, m
-    h_go: float = 15.0  # go headway, m
+    v0: float = checked(30.0, POSITIVE, "m/s")  # maximum speed v_max
+    alpha: float = checked(1.0, NON_NEGATIVE, "1/s")  # gain on V(h) - v
+    beta: float = checked(1.0, NON_NEGATIVE, "1/s")  # gain on v_lead - v
+    h_st: float = checked(2.0, NON_NEGATIVE, "m")  # stopping headway
+    h_go: float = checked(15.0, POSITIVE, "m")  # go headway, > h_st
+
+    def check(self):
+        if not self.h_go > self.h_st:
+            raise fail("h_go", self.h_go, f"> h_st = {self.h_st:g} m")
 
 
 def ovm_accel(p: OVMParams, v, v_lead, gap, dt=None):
@@ -62,13 +68,13 @@ def ovm_accel(p: OVMParams, v, v_lead, gap, dt=None):
 
 
 @struct.dataclass
-class BandoFTLParams:
+class BandoFTLParams(Validated):
     """Bando optimal velocity plus follow-the-leader term. Defaults: Flow."""
 
-    v0: float = 32.0  # maximum speed v_max, m/s
-    alpha: float = 0.5  # gain on V(h) - v, 1/s
-    beta: float = 20.0  # gain on (v_lead - v)/h^2, m^2/s
-    h_st: float = 2.0  # headway scale, m
+    v0: float = checked(32.0, POSITIVE, "m/s")  # maximum speed v_max
+    alpha: float = checked(0.5, NON_NEGATIVE, "1/s")  # gain on V(h) - v
+    beta: float = checked(20.0, NON_NEGATIVE, "m^2/s")  # gain on (v_lead - v)/h^2
+    h_st: float = checked(2.0, POSITIVE, "m")  # headway scale
 
 
 def bando_ftl_accel(p: BandoFTLParams, v, v_lead, gap, dt=None):
@@ -81,15 +87,15 @@ def bando_ftl_accel(p: BandoFTLParams, v, v_lead, gap, dt=None):
 
 
 @struct.dataclass
-class GippsParams:
+class GippsParams(Validated):
     """Gipps (1981) safe-speed model. Decelerations are negative numbers, as in Flow."""
 
-    v0: float = 30.0  # desired speed, m/s
-    acc: float = 1.5  # maximum acceleration, m/s^2
-    b: float = -1.0  # own maximum deceleration (negative), m/s^2
-    b_l: float = -1.0  # estimate of the leader's maximum deceleration (negative), m/s^2
-    s0: float = 2.0  # jam distance, m
-    tau: float = 1.0  # reaction time, s
+    v0: float = checked(30.0, POSITIVE, "m/s")  # desired speed
+    acc: float = checked(1.5, POSITIVE, "m/s^2")  # maximum acceleration
+    b: float = checked(-1.0, NEGATIVE, "m/s^2")  # own maximum deceleration (negative)
+    b_l: float = checked(-1.0, NEGATIVE, "m/s^2")  # the leader's, as estimated (negative)
+    s0: float = checked(2.0, NON_NEGATIVE, "m")  # jam distance
+    tau: float = checked(1.0, POSITIVE, "s")  # reaction time
 
 
 def gipps_accel(p: GippsParams, v, v_lead, gap, dt):
@@ -131,7 +137,7 @@ def equilibrium_speed(accel_fn, params, gap, dt=0.1, iters: int = 60):
 
 
 @struct.dataclass
-class FollowerStopperParams:
+class FollowerStopperParams(Validated):
     """FollowerStopper (thesis eq. 5.1) and its variants, chosen by value, not by code path.
 
     Plain: ``c = 0`` and ``h1 = h2 = h3 = 0``. Gap recovery (eq. 5.3): ``c = 0.001``. Time headway:
@@ -140,17 +146,21 @@ class FollowerStopperParams:
     ``U - v`` there instead.
     """
 
-    U: float = 15.0  # desired speed, m/s (Flow default)
-    dx10: float = 4.5  # m
-    dx20: float = 5.25  # m
-    dx30: float = 6.0  # m
-    d1: float = 1.5  # m/s^2
-    d2: float = 1.0  # m/s^2
-    d3: float = 0.5  # m/s^2
-    h1: float = 0.0  # s
-    h2: float = 0.0  # s
-    h3: float = 0.0  # s
-    c: float = 0.0  # gap-recovery gain, 1/(m s)
+    U: float = checked(15.0, NON_NEGATIVE, "m/s")  # desired speed (Flow default)
+    dx10: float = checked(4.5, NON_NEGATIVE, "m")
+    dx20: float = checked(5.25, NON_NEGATIVE, "m")  # > dx10
+    dx30: float = checked(6.0, NON_NEGATIVE, "m")  # > dx20
+    d1: float = checked(1.5, POSITIVE, "m/s^2")
+    d2: float = checked(1.0, POSITIVE, "m/s^2")
+    d3: float = checked(0.5, POSITIVE, "m/s^2")
+    h1: float = checked(0.0, NON_NEGATIVE, "s")
+    h2: float = checked(0.0, NON_NEGATIVE, "s")
+    h3: float = checked(0.0, NON_NEGATIVE, "s")
+    c: float = checked(0.0, NON_NEGATIVE, "1/(m s)")  # gap-recovery gain
+
+    def check(self):
+        if not self.dx10 < self.dx20 < self.dx30:
+            raise fail("dx10, dx20, dx30", [self.dx10, self.dx20, self.dx30], "increasing")
 
 
 def follower_stopper_gap_recovery(U: float = 15.0) -> FollowerStopperParams:
@@ -184,13 +194,17 @@ def speed_to_accel(v_cmd, v, dt, a_min, a_max):
 
 
 @struct.dataclass
-class PISaturationParams:
+class PISaturationParams(Validated):
     """Proportional-integral controller with saturation (Stern et al. 2018; Flow's PISaturation)."""
 
-    gamma: float = 2.0  # m
-    g_l: float = 7.0  # lower gap threshold, m
-    g_u: float = 30.0  # upper gap threshold, m
-    v_catch: float = 1.0  # catch-up speed, m/s
+    gamma: float = checked(2.0, POSITIVE, "m")
+    g_l: float = checked(7.0, NON_NEGATIVE, "m")  # lower gap threshold
+    g_u: float = checked(30.0, POSITIVE, "m")  # upper gap threshold, > g_l
+    v_catch: float = checked(1.0, NON_NEGATIVE, "m/s")  # catch-up speed
+
+    def check(self):
+        if not self.g_u > self.g_l:
+            raise fail("g_u", self.g_u, f"> g_l = {self.g_l:g} m")
 
 
 def pi_saturation_speed(p: PISaturationParams, v_mean, v_cmd_prev, v_lead, gap, v):

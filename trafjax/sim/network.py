@@ -11,11 +11,24 @@ import dataclasses
 from typing import Literal
 
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from trafjax.sim.state import FREE_GAP, NO_LEADER, TrafficState
+from trafjax.validation import (
+    FINITE,
+    FRACTION,
+    NON_NEGATIVE,
+    POSITIVE,
+    Range,
+    Validated,
+    ValidationError,
+    checked,
+    fail,
+)
 
 Topology = Literal["ring", "open", "platoon"]
+MAX_INFLOW = 20_000.0  # veh/h per lane; road capacity is about 2000-2500
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,29 +47,41 @@ class Network:
 
     def __post_init__(self):
         if self.topology not in ("ring", "open", "platoon"):
-            raise ValueError(f"unknown topology {self.topology!r}; use ring, open or platoon")
-        if self.num_slots < 1:
-            raise ValueError(f"num_slots must be >= 1, got {self.num_slots}")
+            raise fail("topology", self.topology, "ring, open or platoon")
+        if not (isinstance(self.num_slots, int) and self.num_slots >= 1):
+            raise fail("num_slots", self.num_slots, "an integer >= 1 (vehicle slots)")
         if self.num_lanes != 1:
             raise NotImplementedError("multi-lane networks are not implemented yet")
 
 
 @struct.dataclass
-class RoadParams:
+class RoadParams(Validated):
     """Traced road constants. Unused fields (an inflow on a ring) are simply ignored."""
 
-    length: float = 260.0  # m, ring circumference or open-road length
-    limit_starts: jnp.ndarray = struct.field(default_factory=lambda: jnp.zeros(1))  # (K,) m
-    limit_speeds: jnp.ndarray = struct.field(default_factory=lambda: jnp.full(1, 30.0))  # (K,) m/s
-    inflow_rate: float = 0.0  # veh/h entering at x = 0 (open road)
-    inflow_speed: float = 10.0  # m/s, entry speed
-    inflow_av_fraction: float = 0.0  # share of inflow vehicles that are AVs, deterministic
-    insert_min_gap: float = 2.0  # m, an entry needs gap >= insert_min_gap + insert_headway v_in
-    insert_headway: float = 1.0  # s
-    leader_time: jnp.ndarray = struct.field(default_factory=lambda: jnp.zeros(1))  # (M,) s
-    leader_position: jnp.ndarray = struct.field(default_factory=lambda: jnp.zeros(1))  # (M,) m
-    leader_speed: jnp.ndarray = struct.field(default_factory=lambda: jnp.zeros(1))  # (M,) m/s
-    leader_length: float = 5.0  # m
+    length: float = checked(260.0, POSITIVE, "m")  # ring circumference or open-road length
+    limit_starts: jnp.ndarray = checked(lambda: jnp.zeros(1), NON_NEGATIVE, "m")  # (K,) increasing
+    limit_speeds: jnp.ndarray = checked(lambda: jnp.full(1, 30.0), POSITIVE, "m/s")  # (K,)
+    inflow_rate: float = checked(0.0, Range(0.0, MAX_INFLOW), "veh/h")  # entering at x = 0
+    inflow_speed: float = checked(10.0, NON_NEGATIVE, "m/s")  # entry speed
+    inflow_av_fraction: float = checked(0.0, FRACTION)  # share of inflow AVs, deterministic
+    insert_min_gap: float = checked(2.0, NON_NEGATIVE, "m")  # entry needs gap >= this + h v_in
+    insert_headway: float = checked(1.0, NON_NEGATIVE, "s")  # h
+    leader_time: jnp.ndarray = checked(lambda: jnp.zeros(1), FINITE, "s")  # (M,) increasing
+    leader_position: jnp.ndarray = checked(lambda: jnp.zeros(1), FINITE, "m")  # (M,)
+    leader_speed: jnp.ndarray = checked(lambda: jnp.zeros(1), NON_NEGATIVE, "m/s")  # (M,)
+    leader_length: float = checked(5.0, NON_NEGATIVE, "m")
+
+    def check(self):
+        if self.limit_starts.shape != self.limit_speeds.shape:
+            raise fail("limit_speeds", self.limit_speeds,
+                       f"one speed per segment start ({self.limit_starts.shape[-1]})")
+        if np.any(np.diff(np.asarray(self.limit_starts)) <= 0):
+            raise fail("limit_starts", self.limit_starts, "increasing")
+        if not self.leader_time.shape == self.leader_position.shape == self.leader_speed.shape:
+            raise ValidationError("leader_time, leader_position and leader_speed must have "
+                                  "the same length")
+        if np.any(np.diff(np.asarray(self.leader_time)) <= 0):
+            raise fail("leader_time", self.leader_time, "increasing")
 
 
 def speed_limit_ahead(road: RoadParams, x, decel):

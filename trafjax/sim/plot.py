@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from trafjax.fileio import atomic_path  # noqa: E402
 
 
 def time_space_diagram(time, position, speed, active, *, ring_length=None, title=None,
@@ -39,7 +39,8 @@ def time_space_diagram(time, position, speed, active, *, ring_length=None, title
     fig.colorbar(sc, ax=ax, label="speed (m/s)")
     if path is not None:
         fig.tight_layout()
-        fig.savefig(Path(path))
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp)
         plt.close(fig)
     return fig
 
@@ -61,6 +62,7 @@ def speed_plot(time, speed, active, *, highlight=None, title=None, path=None):
         ax.set_title(title)
     fig.tight_layout()
     if path is not None:
-        fig.savefig(Path(path))
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp)
         plt.close(fig)
     return fig

@@ -19,6 +19,7 @@ from trafjax.sim import models
 from trafjax.sim.network import Network, RoadParams, virtual_leader
 from trafjax.sim.state import AV, HUMAN, PIState, TrafficState
 from trafjax.sim.step import SimParams, Simulator, update_leaders
+from trafjax.validation import ValidationError, fail, is_traced, validate
 
 VEHICLE_LENGTH = 5.0  # m
 
@@ -38,13 +39,30 @@ class Scenario:
     def __post_init__(self):
         n = self.sim.network.num_slots
         if not 0 <= self.num_initial <= n:
-            raise ValueError(f"num_initial must be in [0, {n}], got {self.num_initial}")
+            raise fail("num_initial", self.num_initial, f"an integer in [0, {n}]")
         if not 0 <= self.num_av <= self.num_initial:
-            raise ValueError(
-                f"num_av must be in [0, num_initial={self.num_initial}], got {self.num_av}"
-            )
+            raise fail("num_av", self.num_av, f"an integer in [0, {self.num_initial}] "
+                       "(the vehicles present at the start)")
         if self.sim.network.topology in ("ring", "platoon") and self.num_initial != n:
-            raise ValueError("rings and platoons keep every slot active: num_initial = num_slots")
+            raise ValidationError("rings and platoons keep every slot active: "
+                                  "num_initial = num_slots")
+
+    def check_params(self, params: SimParams) -> None:
+        """Refuse ``params`` this scenario cannot run (``ValidationError``, one line): any field
+        outside its declared range, a human-model struct of another model, vehicles that do not
+        fit on the ring, or a replayed leader of fewer than two samples."""
+        validate(params)
+        expected = models.HUMAN_MODELS[self.sim.human_model][0]
+        if not isinstance(params.human, expected):
+            raise ValidationError(f"human parameters are {type(params.human).__name__}, but the "
+                                  f"human model {self.sim.human_model!r} needs {expected.__name__}")
+        topology = self.sim.network.topology
+        if topology == "ring":
+            check_ring_fits(self.num_slots, params.road.length, "road.length")
+        if topology == "open" and self.num_initial:
+            check_ring_fits(self.num_initial, params.road.length, "road.length")
+        if topology == "platoon" and params.road.leader_time.shape[-1] < 2:
+            raise ValidationError("the replayed leader trajectory needs at least two samples")
 
     @property
     def num_slots(self) -> int:
@@ -66,6 +84,8 @@ class Scenario:
         replayed leader (platoon), at rest on rings and at the entry or equilibrium speed elsewhere.
         ``key`` is unused and reserved for randomised layouts."""
         del key
+        if not is_traced(params):
+            self.check_params(params)
         n, road = self.num_slots, params.road
         topology = self.sim.network.topology
         slot = jnp.arange(n, dtype=jnp.float32)
@@ -100,6 +120,7 @@ class Scenario:
             pi=PIState.create(n, self.sim.pi_history_steps),
             time=jnp.zeros((), jnp.float32),
             num_collisions=jnp.zeros((), jnp.int32),
+            invalid=jnp.zeros((), bool),
             num_inserted=jnp.zeros((), jnp.int32),
             num_exited=jnp.zeros((), jnp.int32),
             inflow_credit=jnp.zeros((), jnp.float32),
@@ -121,6 +142,14 @@ class Scenario:
         return traffic.replace(time=jnp.zeros_like(traffic.time))
 
 
+def check_ring_fits(num_vehicles: int, length, name: str) -> None:
+    """Refuse a road ``length`` (m) on which ``num_vehicles`` vehicles of ``VEHICLE_LENGTH`` m
+    do not fit with a positive gap each (``ValidationError`` naming the field ``name``)."""
+    if not np.all(np.asarray(length) > num_vehicles * VEHICLE_LENGTH):
+        raise fail(name, length, f"> {num_vehicles} vehicles x {VEHICLE_LENGTH:g} m = "
+                   f"{num_vehicles * VEHICLE_LENGTH:g} m (the vehicles must fit on the road)")
+
+
 def equilibrium_gap(accel_fn, params, v, dt=0.1, iters: int = 60, max_gap: float = 1e3):
     """Gap (m) at which a vehicle following a leader at the same speed ``v`` does not accelerate."""
 
@@ -132,6 +161,13 @@ def equilibrium_gap(accel_fn, params, v, dt=0.1, iters: int = 60, max_gap: float
 
     lo, hi = jax.lax.fori_loop(0, iters, bisect, (jnp.zeros_like(v), jnp.full_like(v, max_gap)))
     return 0.5 * (lo + hi)
+
+
+def checked(scenario: Scenario, params: SimParams) -> tuple[Scenario, SimParams]:
+    """``(scenario, params)`` after ``scenario.check_params(params)``: what every builder
+    returns, so a scenario the Python API builds is one that can run."""
+    scenario.check_params(params)
+    return scenario, params
 
 
 def default_human(human_model: str, **overrides):
@@ -162,7 +198,7 @@ def ring(
         human=default_human(human_model, **(human or {})),
         noise=noise,
     )
-    return Scenario(sim, num_initial=num_vehicles, num_av=num_av), params
+    return checked(Scenario(sim, num_initial=num_vehicles, num_av=num_av), params)
 
 
 def open_road(
@@ -188,7 +224,8 @@ def open_road(
     """
     starts = np.asarray([s for s, _ in limits], np.float32)
     if starts[0] != 0.0 or np.any(np.diff(starts) <= 0):
-        raise ValueError(f"speed-limit segments must start at 0 and increase, got {limits}")
+        raise ValidationError(f"limits = {limits}: speed-limit segments must start at 0 and "
+                              "increase")
     sim_options.setdefault("av_controller", "external" if av_fraction > 0 else "human")
     sim = Simulator(Network("open", num_slots), human_model=human_model, **sim_options)
     human = {"a": 1.3, "b": 2.0, **(human or {})} if human_model == "idm" else human or {}
@@ -205,19 +242,48 @@ def open_road(
         human=default_human(human_model, **human),
         noise=noise,
     )
-    return Scenario(sim, num_initial=num_initial, num_av=0), params
+    return checked(Scenario(sim, num_initial=num_initial, num_av=0), params)
+
+
+TRAJECTORY_COLUMNS = {"time": "time_s", "position": "position_m", "speed": "speed_mps",
+                      "accel": "accel_mps2"}
+"""Array name -> column of an I-24 drive's ``trajectory.csv``."""
 
 
 def load_i24_trajectory(folder: str | Path) -> dict[str, np.ndarray]:
     """Read ``trajectory.csv`` of an I-24 drive: arrays ``time`` (s), ``position`` (m), ``speed``
-    (m/s), ``accel`` (m/s^2), each (M,)."""
+    (m/s), ``accel`` (m/s^2), each (M,).
+
+    Refused with one line (``ValidationError``; ``FileNotFoundError`` without the file): missing
+    columns, fewer than two rows, a value that is not a finite number, time not increasing,
+    negative speeds."""
     path = Path(folder) / "trajectory.csv"
     if not path.is_file():
         raise FileNotFoundError(f"no trajectory.csv in {folder}")
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
-    cols = {"time": "time_s", "position": "position_m", "speed": "speed_mps", "accel": "accel_mps2"}
-    return {k: np.asarray([float(r[c]) for r in rows], np.float32) for k, c in cols.items()}
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        missing = sorted(set(TRAJECTORY_COLUMNS.values()) - set(reader.fieldnames or []))
+        if missing:
+            raise ValidationError(f"{path}: missing columns {missing} (needs "
+                                  f"{', '.join(TRAJECTORY_COLUMNS.values())})")
+        rows = list(reader)
+    if len(rows) < 2:
+        raise ValidationError(f"{path}: {len(rows)} data rows; a drive needs at least two")
+    out = {}
+    for name, column in TRAJECTORY_COLUMNS.items():
+        try:
+            values = np.asarray([float(r[column]) for r in rows], np.float64)
+        except (TypeError, ValueError):
+            raise ValidationError(f"{path}: column {column} holds a value that is not a "
+                                  "number") from None
+        if not np.all(np.isfinite(values)):
+            raise ValidationError(f"{path}: column {column} holds a non-finite value")
+        out[name] = values.astype(np.float32)
+    if np.any(np.diff(out["time"]) <= 0):
+        raise ValidationError(f"{path}: time_s must increase from row to row")
+    if np.any(out["speed"] < 0):
+        raise ValidationError(f"{path}: speed_mps must be >= 0")
+    return out
 
 
 def platoon(
@@ -248,4 +314,4 @@ def platoon(
         human=default_human(human_model, **human),
         noise=noise,
     )
-    return Scenario(sim, num_initial=num_vehicles, num_av=num_av), params
+    return checked(Scenario(sim, num_initial=num_vehicles, num_av=num_av), params)

@@ -55,6 +55,8 @@ class TrafficState:
     pi: PIState
     time: jnp.ndarray  # () s
     num_collisions: jnp.ndarray  # () int32, vehicle-steps in collision so far
+    invalid: jnp.ndarray  # () bool, sticky: an active vehicle's position or speed became
+    # non-finite (numerically invalid; its collisions are then unknown, not zero)
     num_inserted: jnp.ndarray  # () int32, vehicles entered from the inflow
     num_exited: jnp.ndarray  # () int32, vehicles that left at the outflow
     inflow_credit: jnp.ndarray  # () float, vehicles owed by the inflow process

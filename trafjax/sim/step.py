@@ -8,6 +8,7 @@ differentiable with respect to the AV accelerations and the driver parameters.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from typing import Any, Literal
 
 import jax
@@ -17,27 +18,35 @@ from flax import struct
 from trafjax.sim import models
 from trafjax.sim.network import Network, RoadParams, find_leaders, speed_limit_ahead
 from trafjax.sim.state import AV, HUMAN, TrafficState
+from trafjax.validation import NON_NEGATIVE, POSITIVE, Range, Validated, checked, fail
 
 AVController = Literal["human", "external", "follower_stopper", "pi_saturation"]
 NoiseForm = Literal["sqrt_dt", "unscaled"]
+MAX_DT = 2.0  # s, the longest step accepted: the thesis's scenarios use 0.1 to 0.5 s
+NON_POSITIVE = Range(high=0.0)
 
 
 @struct.dataclass
-class SimParams:
+class SimParams(Validated):
     """Traced simulation constants. ``human`` is the model struct new (inflow) vehicles get."""
 
-    dt: float = 0.1  # s
+    dt: float = checked(0.1, Range(0.0, MAX_DT, low_open=True), "s")
     road: RoadParams = struct.field(default_factory=RoadParams)
     human: Any = struct.field(default_factory=models.IDMParams)
-    noise: float = 0.2  # std of the human acceleration noise, m/s^2 (see ``NoiseForm``)
-    limit_decel: float = 1.5  # m/s^2, braking drivers plan for ahead of a lower speed limit
-    av_accel_min: float = -1.0  # m/s^2
-    av_accel_max: float = 1.0  # m/s^2
-    failsafe_gap: float = 2.0  # m, the gap the AV failsafe always keeps (IDM's s0)
+    noise: float = checked(0.2, NON_NEGATIVE, "m/s^2")  # human accel noise std (``NoiseForm``)
+    limit_decel: float = checked(1.5, POSITIVE, "m/s^2")  # braking planned ahead of a lower limit
+    av_accel_min: float = checked(-1.0, NON_POSITIVE, "m/s^2")
+    av_accel_max: float = checked(1.0, NON_NEGATIVE, "m/s^2")
+    failsafe_gap: float = checked(2.0, NON_NEGATIVE, "m")  # the gap the AV failsafe keeps (s0)
     follower_stopper: models.FollowerStopperParams = struct.field(
         default_factory=models.FollowerStopperParams
     )
     pi: models.PISaturationParams = struct.field(default_factory=models.PISaturationParams)
+
+    def check(self):
+        if not self.av_accel_max > self.av_accel_min:
+            raise fail("av_accel_max", self.av_accel_max,
+                       f"> av_accel_min = {self.av_accel_min:g} m/s^2")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,14 +74,14 @@ class Simulator:
 
     def __post_init__(self):
         if self.human_model not in models.HUMAN_MODELS:
-            raise ValueError(
-                f"unknown human model {self.human_model!r}; "
-                f"choose from {sorted(models.HUMAN_MODELS)}"
-            )
-        if self.av_controller not in ("human", "external", "follower_stopper", "pi_saturation"):
-            raise ValueError(f"unknown AV controller {self.av_controller!r}")
-        if self.noise_form not in ("sqrt_dt", "unscaled"):
-            raise ValueError(f"unknown noise form {self.noise_form!r}; use sqrt_dt or unscaled")
+            raise fail("human_model", self.human_model, f"one of {sorted(models.HUMAN_MODELS)}")
+        if self.av_controller not in typing.get_args(AVController):
+            raise fail("av_controller", self.av_controller,
+                       f"one of {list(typing.get_args(AVController))}")
+        if self.noise_form not in typing.get_args(NoiseForm):
+            raise fail("noise_form", self.noise_form, f"one of {list(typing.get_args(NoiseForm))}")
+        if not (isinstance(self.pi_history_steps, int) and self.pi_history_steps >= 1):
+            raise fail("pi_history_steps", self.pi_history_steps, "an integer >= 1")
 
     def replace(self, **changes) -> Simulator:
         return dataclasses.replace(self, **changes)
@@ -196,15 +205,18 @@ def apply_inflow(params: SimParams, state: TrafficState) -> TrafficState:
 
 
 def update_leaders(network: Network, road: RoadParams, state: TrafficState) -> TrafficState:
-    """Recompute leaders and gaps, and flag collisions (an active vehicle with a negative gap)."""
+    """Recompute leaders and gaps, flag collisions (an active vehicle with a negative gap) and a
+    numerically invalid state (an active vehicle whose position or speed is not finite)."""
     leader, gap, leader_speed = find_leaders(network, road, state)
     collided = state.active & (gap < 0.0)
+    finite = jnp.isfinite(state.position) & jnp.isfinite(state.speed)
     return state.replace(
         leader=leader,
         gap=gap,
         leader_speed=leader_speed,
         collided=collided,
         num_collisions=state.num_collisions + jnp.sum(collided, dtype=jnp.int32),
+        invalid=state.invalid | jnp.any(state.active & ~finite),
     )
 
 
@@ -220,10 +232,12 @@ class Frame:
     active: jnp.ndarray
     kind: jnp.ndarray
     collided: jnp.ndarray
+    invalid: jnp.ndarray  # () bool, the state is numerically invalid (``TrafficState.invalid``)
 
     @classmethod
     def of(cls, s: TrafficState) -> Frame:
-        return cls(s.time, s.position, s.speed, s.accel, s.lane, s.active, s.kind, s.collided)
+        return cls(s.time, s.position, s.speed, s.accel, s.lane, s.active, s.kind, s.collided,
+                   s.invalid)
 
 
 def rollout(sim: Simulator, params: SimParams, state: TrafficState, key, num_steps: int,
