@@ -52,10 +52,29 @@ from trafjax.ant.walls import (
     push_out,
 )
 from trafjax.envs.base import Box, Env
+from trafjax.validation import (
+    FINITE,
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    POSITIVE_INT,
+    Range,
+    Validated,
+    checked,
+    fail,
+    format_value,
+    validate,
+)
 
 HORIZON = 500
 GOAL_RANGE = np.array([10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0] + [0.5, 0.3] * 4, np.float32)
 """(15,) half-width of a relative goal on qpos[:15] (m for x, y, z; quaternion; rad)."""
+
+GOAL_INDEX = Range(-1, integer=True)
+"""-1 (training goals) or an index into ``eval_goals``."""
+
+SENSOR_SPAN = Range(0.0, 2.0 * np.pi, low_open=True)
+"""Angular width of the range sensors' fan (bearings are read in [-pi, pi))."""
 
 
 def _reset_physics(key, physics: AntPhysics, qpos_noise, qvel_noise):
@@ -101,19 +120,27 @@ class AntSpaces:
 
 
 @struct.dataclass
-class AntNavigationParams:
-    """Traced constants of Ant Maze / Ant Four Rooms."""
+class AntNavigationParams(Validated):
+    """Traced constants of Ant Maze / Ant Four Rooms, each with its valid range."""
 
-    eval_goals: jnp.ndarray  # (K, 2) m, evaluation goals (Four Rooms: also the training goals)
-    goal_low: jnp.ndarray  # (2,) m, uniform training goals (Maze)
-    goal_high: jnp.ndarray  # (2,) m
-    goal_range: jnp.ndarray  # (15,) half-width of a relative goal
-    goal_index: int = -1  # -1: training goal drawn per episode; k >= 0: eval_goals[k]
-    reward_scale: float = 0.1  # reward = -reward_scale * distance (m)
-    success_distance: float = 5.0  # m
-    wall_radius: float = 0.25  # m, torso radius used against walls
-    qpos_noise: float = 0.1  # U(-a, a) on qpos at reset
-    qvel_noise: float = 0.1  # std of N(0, s^2) on qvel at reset
+    eval_goals: jnp.ndarray = checked(allowed=FINITE, unit="m")  # (K, 2) (Four Rooms: training)
+    goal_low: jnp.ndarray = checked(allowed=FINITE, unit="m")  # (2,) uniform training goals
+    goal_high: jnp.ndarray = checked(allowed=FINITE, unit="m")  # (2,), >= goal_low
+    goal_range: jnp.ndarray = checked(allowed=POSITIVE)  # (15,) half-width of a relative goal
+    goal_index: int = checked(-1, GOAL_INDEX)  # -1: training goal per episode; k: eval_goals[k]
+    reward_scale: float = checked(0.1, POSITIVE, "per m")  # reward = -reward_scale * distance
+    success_distance: float = checked(5.0, POSITIVE, "m")
+    wall_radius: float = checked(0.25, NON_NEGATIVE, "m")  # torso radius used against walls
+    qpos_noise: float = checked(0.1, NON_NEGATIVE)  # U(-a, a) on qpos at reset
+    qvel_noise: float = checked(0.1, NON_NEGATIVE)  # std of N(0, s^2) on qvel at reset
+
+    def check(self) -> None:
+        if not np.all(np.asarray(self.goal_low) <= np.asarray(self.goal_high)):
+            raise fail("goal_high", self.goal_high, f">= goal_low = {format_value(self.goal_low)}")
+        num_goals = np.shape(self.eval_goals)[-2]
+        if not np.all(np.asarray(self.goal_index) < num_goals):
+            raise fail("goal_index", self.goal_index,
+                       f"-1 or an index of the {num_goals} eval_goals")
 
 
 @struct.dataclass
@@ -132,19 +159,24 @@ class AntNavigationEnv(AntSpaces, Env):
     """
 
     layout: tuple[str, ...] = MAZE_LAYOUT
-    cell: float = MAZE_CELL
+    cell: float = checked(MAZE_CELL, POSITIVE, "m")
     goal_sampling: Literal["uniform", "choice"] = "uniform"
-    eval_goals: tuple[tuple[float, float], ...] = ((16.0, 0.0), (16.0, 16.0), (0.0, 16.0))
-    goal_low: float = -4.0
-    goal_high: float = 20.0
+    eval_goals: tuple[tuple[float, float], ...] = checked(
+        ((16.0, 0.0), (16.0, 16.0), (0.0, 16.0)), FINITE, "m")
+    goal_low: float = checked(-4.0, FINITE, "m")
+    goal_high: float = checked(20.0, FINITE, "m")  # >= goal_low
     pipeline: Pipeline = "mjx"
-    horizon: int = HORIZON
+    horizon: int = checked(HORIZON, POSITIVE_INT, "steps")
     name: str = "ant-navigation"
 
     def __post_init__(self):
+        validate(self)
         if self.goal_sampling not in ("uniform", "choice"):
-            raise ValueError(f"unknown goal_sampling {self.goal_sampling!r}; "
-                             "use uniform or choice")
+            raise fail("goal_sampling", self.goal_sampling, "one of 'uniform', 'choice'")
+        if not self.eval_goals or np.shape(self.eval_goals)[1:] != (2,):
+            raise fail("eval_goals", self.eval_goals, "one or more (x, y) goals")
+        if self.goal_high < self.goal_low:
+            raise fail("goal_high", self.goal_high, f">= goal_low = {self.goal_low:g}")
         AntPhysics(self.pipeline)  # validates the name
 
     @property
@@ -218,9 +250,10 @@ class AntFourRoomsEnv(AntNavigationEnv):
     (20, 20), one drawn per training episode."""
 
     layout: tuple[str, ...] = FOUR_ROOMS_LAYOUT
-    cell: float = FOUR_ROOMS_CELL
+    cell: float = checked(FOUR_ROOMS_CELL, POSITIVE, "m")
     goal_sampling: Literal["uniform", "choice"] = "choice"
-    eval_goals: tuple[tuple[float, float], ...] = ((20.0, 0.0), (0.0, 20.0), (20.0, 20.0))
+    eval_goals: tuple[tuple[float, float], ...] = checked(
+        ((20.0, 0.0), (0.0, 20.0), (20.0, 20.0)), FINITE, "m")
     name: str = "ant-four-rooms-v0"
 
 
@@ -230,18 +263,23 @@ class AntFourRoomsEnv(AntNavigationEnv):
 
 
 @struct.dataclass
-class AntGatherParams:
-    """Traced constants of Ant Gather."""
+class AntGatherParams(Validated):
+    """Traced constants of Ant Gather, each with its valid range."""
 
-    goal_range: jnp.ndarray  # (15,) half-width of a relative goal
-    catch_radius: float = 1.0  # m
-    sensor_range: float = 6.0  # m
-    sensor_span: float = 2.0 * np.pi  # rad (h-baselines; rllab: pi)
-    fall_z_min: float = 0.3  # m, torso height outside [min, max] terminates
-    fall_z_max: float = 1.0  # m
-    wall_radius: float = 0.25  # m
-    qpos_noise: float = 0.1
-    qvel_noise: float = 0.1
+    goal_range: jnp.ndarray = checked(allowed=POSITIVE)  # (15,) half-width of a relative goal
+    catch_radius: float = checked(1.0, POSITIVE, "m")
+    sensor_range: float = checked(6.0, POSITIVE, "m")
+    sensor_span: float = checked(2.0 * np.pi, SENSOR_SPAN, "rad")  # h-baselines; rllab: pi
+    fall_z_min: float = checked(0.3, FINITE, "m")  # torso height outside [min, max] terminates
+    fall_z_max: float = checked(1.0, FINITE, "m")  # > fall_z_min
+    wall_radius: float = checked(0.25, NON_NEGATIVE, "m")
+    qpos_noise: float = checked(0.1, NON_NEGATIVE)
+    qvel_noise: float = checked(0.1, NON_NEGATIVE)
+
+    def check(self) -> None:
+        if not np.all(np.asarray(self.fall_z_min) < np.asarray(self.fall_z_max)):
+            raise fail("fall_z_max", self.fall_z_max,
+                       f"> fall_z_min = {format_value(self.fall_z_min)}")
 
 
 @struct.dataclass
@@ -266,16 +304,19 @@ class AntGatherEnv(AntSpaces, Env):
     episode also terminates when every object is caught, truncates at 500 steps.
     """
 
-    num_apples: int = 8
-    num_bombs: int = 8
-    num_bins: int = 10
+    num_apples: int = checked(8, NON_NEGATIVE_INT)
+    num_bombs: int = checked(8, NON_NEGATIVE_INT)
+    num_bins: int = checked(10, POSITIVE_INT)  # per sensor (apples, bombs)
     pipeline: Pipeline = "mjx"
-    horizon: int = HORIZON
+    horizon: int = checked(HORIZON, POSITIVE_INT, "steps")
     name: str = "ant-gather-v0"
 
     def __post_init__(self):
-        if self.num_apples + self.num_bombs > len(self.candidate_cells):
-            raise ValueError("too many objects for the free even-coordinate cells")
+        validate(self)
+        cells = len(self.candidate_cells)
+        if not 1 <= self.num_apples + self.num_bombs <= cells:
+            raise fail("num_apples + num_bombs", self.num_apples + self.num_bombs,
+                       f"an integer in [1, {cells}] (the free even-coordinate cells)")
         AntPhysics(self.pipeline)  # validates the name
 
     @property
