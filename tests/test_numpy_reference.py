@@ -5,7 +5,8 @@ The NumPy step below is written from the documented semantics (``step.Simulator.
 ``step.apply_inflow``), one vehicle at a time, in float64, with no jax:
 
 1. every active vehicle's IDM acceleration from its current leader, gap and leader speed, with
-   the desired speed capped by the speed limit ahead (no noise);
+   the desired speed capped by the speed limit ahead (no noise), then capped by the safe
+   velocity gap/dt + (v_lead - v)/2 on the gap less the 1 cm rounding margin (stop if negative);
 2. ballistic integration with a >= -v/dt;
 3. outflow: a vehicle whose front passed the end of the road leaves and frees its slot;
 4. inflow: the credit grows by rate/3600 dt; one vehicle enters at x = 0 into the next free slot
@@ -21,6 +22,7 @@ import jax
 import numpy as np
 
 from trafjax.sim import scenarios
+from trafjax.sim.step import HUMAN_FAILSAFE_MARGIN
 
 FREE_GAP = 1e4  # m
 MIN_GAP = 1e-3  # m
@@ -80,6 +82,14 @@ class NumpyOpenRoad:
                 v_leads.append(self.v[i])
         return gaps, v_leads
 
+    def _safe(self, a, v, v_lead, gap):
+        """The safe-velocity cap: v + a dt <= gap/dt + (v_lead - v)/2, stopping when even
+        v = 0 is above it."""
+        v_safe = gap / self.dt + 0.5 * (v_lead - v)
+        if v + a * self.dt <= v_safe:
+            return a
+        return (v_safe - v) / self.dt if v_safe > 0 else -v / self.dt
+
     def step(self):
         dt = self.dt
         # 1-2. accelerations and ballistic integration
@@ -88,6 +98,7 @@ class NumpyOpenRoad:
                 continue
             v0 = min(self.idm["v0"], self._speed_limit(self.x[i]))
             a = self._idm(self.v[i], self.v_lead[i], self.gap[i], v0)
+            a = self._safe(a, self.v[i], self.v_lead[i], self.gap[i] - HUMAN_FAILSAFE_MARGIN)
             a = max(a, -self.v[i] / dt)
             self.x[i] += self.v[i] * dt + 0.5 * a * dt * dt
             self.v[i] = max(self.v[i] + a * dt, 0.0)

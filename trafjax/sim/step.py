@@ -24,6 +24,7 @@ AVController = Literal["human", "external", "follower_stopper", "pi_saturation"]
 NoiseForm = Literal["sqrt_dt", "unscaled"]
 MAX_DT = 2.0  # s, the longest step accepted: the thesis's scenarios use 0.1 to 0.5 s
 NON_POSITIVE = Range(high=0.0)
+HUMAN_FAILSAFE_MARGIN = 0.01  # m: float32 rounding room, so a tight safe speed never overlaps
 
 
 @struct.dataclass
@@ -62,6 +63,11 @@ class Simulator:
       adds N(0, noise) (the earlier papers).
     - ``av_failsafe``: apply the safe-velocity failsafe (``models.safe_velocity``) to AVs not
       driving as humans, on the gap beyond ``failsafe_gap``.
+    - ``human_failsafe``: cap human accelerations (noise included) by the same safe velocity on
+      the gap less a 1 cm rounding margin, as SUMO caps every driver at its safe speed (Flow's
+      default speed mode). In ordinary traffic it never binds (IDM keeps gaps far above v dt);
+      it keeps noisy drivers with long steps (dt up to ``MAX_DT``) or extreme parameters from
+      overlapping, so a collision can only come from an AV (or a failsafe turned off).
     - ``pi_history_steps``: length of the PI controller's speed memory (38 s / dt in Flow).
     """
 
@@ -70,6 +76,7 @@ class Simulator:
     av_controller: AVController = "external"
     noise_form: NoiseForm = "sqrt_dt"
     av_failsafe: bool = True
+    human_failsafe: bool = True
     pi_history_steps: int = 380
 
     def __post_init__(self):
@@ -125,6 +132,9 @@ class Simulator:
         """Advance by ``params.dt``. ``av_accel``: (N,) or scalar, read for AV slots only when
         ``av_controller == 'external'``."""
         accel = self.human_accel(params, state, key)
+        if self.human_failsafe:
+            accel = models.apply_failsafe(accel, state.speed, state.leader_speed,
+                                          state.gap - HUMAN_FAILSAFE_MARGIN, params.dt)
         pi = state.pi
         if self.av_controller != "human":
             av, pi = self.av_accel(params, state, av_accel)
