@@ -1,13 +1,114 @@
-"""Orbax checkpoints of whole training states (atomic: a step directory appears only when its
-write completed), for ``--resume``."""
+"""A run folder on disk: orbax checkpoints of whole training states sealed by manifests, and
+the rules that keep a new run from mixing with, or destroying, what a folder holds.
+
+Orbax writes a step into a temporary folder and renames it, so ``checkpoints/<step>`` appears only
+once its write completed. ``save`` then seals the step: ``<step>/trafjax_manifest.json`` records
+the size (bytes) and SHA-256 of every file of the step. ``restore`` checks the seal first and
+refuses a step with a changed, missing or truncated file, or without a manifest
+(``CheckpointError``), so a damaged checkpoint is never loaded; ``intact_steps`` lists the steps
+that can be fallen back to. Orbax's ``max_to_keep`` deletes a step folder with the manifest
+inside it.
+
+A fresh run goes only into a missing or empty folder (``check_fresh_folder``); ``--overwrite``
+removes a run's own files (``RUN_FILES``, ``checkpoints/``) and nothing else. ``metrics.csv``
+grows by appended blocks of rows and is never rewritten.
+"""
 
 from __future__ import annotations
 
+import csv
+import hashlib
+import io
+import json
+import math
+import shutil
 from pathlib import Path
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from trafjax.fileio import write_text_atomic
+
+MANIFEST = "trafjax_manifest.json"
+READ_BLOCK = 1 << 20  # bytes read at a time while hashing
+LEARNING_CURVE, TIMESPACE = "learning_curve.png", "timespace.png"
+RUN_FILES = ("config.json", "metrics.csv", "summary.json", LEARNING_CURVE, TIMESPACE)
+"""The files a run writes into its folder besides ``checkpoints/``: what ``--overwrite`` removes."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be restored (damaged, unsealed, absent, or of another state):
+    printed as one line, exit status 2."""
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used as asked (occupied, damaged, nothing to resume): printed
+    as one line, exit status 2."""
+
+
+def saved_steps(run_dir: str | Path) -> list[int]:
+    """The steps under ``<run_dir>/checkpoints``, oldest first, from the folder names alone
+    (a step whose orbax metadata is gone still counts, and is then found damaged)."""
+    path = Path(run_dir) / "checkpoints"
+    if not path.is_dir():
+        return []
+    return sorted(int(p.name) for p in path.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(READ_BLOCK), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def digests(step_dir: Path) -> dict[str, list]:
+    """Relative path -> [size in bytes, SHA-256 hex] of every file of a step folder but the
+    manifest."""
+    files = (p for p in sorted(step_dir.rglob("*")) if p.is_file())
+    return {p.relative_to(step_dir).as_posix(): [p.stat().st_size, sha256(p)] for p in files
+            if p.relative_to(step_dir).as_posix() != MANIFEST}
+
+
+def seal(step_dir: Path) -> None:
+    """Write the manifest of a completed step folder."""
+    write_text_atomic(step_dir / MANIFEST, json.dumps({"files": digests(step_dir)}, indent=1))
+
+
+def read_manifest(step_dir: Path) -> dict[str, tuple[int, str]] | str:
+    """The sealed files of a step folder, or what is wrong with its manifest."""
+    try:
+        raw = json.loads((step_dir / MANIFEST).read_text())["files"]
+        return {str(name): (int(size), str(digest)) for name, (size, digest) in raw.items()}
+    except FileNotFoundError:
+        return f"it has no {MANIFEST} (its save did not finish, or it predates manifests)"
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return f"its {MANIFEST} is unreadable"
+
+
+def damage(step_dir: Path) -> str | None:
+    """What is wrong with a step folder (a file changed, missing or truncated since it was
+    sealed, no manifest), or None when every sealed file is as it was saved."""
+    sealed = read_manifest(step_dir)
+    if isinstance(sealed, str):
+        return sealed
+    for name, (size, digest) in sealed.items():
+        path = step_dir / name
+        if not path.is_file():
+            return f"{name} is missing"
+        if path.stat().st_size != size:
+            return f"{name} has {path.stat().st_size} bytes, {size} were saved"
+        if sha256(path) != digest:
+            return f"{name} changed since it was saved (SHA-256 differs)"
+    return None
+
+
+def one_line(err: BaseException, limit: int = 200) -> str:
+    """The first line of an exception's message, at most ``limit`` characters."""
+    text = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _is_empty(x) -> bool:
@@ -25,25 +126,131 @@ class Checkpointer:
     """Save and restore pytrees under ``<run dir>/checkpoints/<step>``; keeps the last ``keep``."""
 
     def __init__(self, run_dir: str | Path, keep: int = 2):
-        self.path = Path(run_dir).resolve() / "checkpoints"
+        self.run_dir = Path(run_dir).resolve()
+        self.path = self.run_dir / "checkpoints"
         self.manager = ocp.CheckpointManager(
             self.path, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
 
     def save(self, step: int, tree) -> None:
+        """Save ``tree`` as ``step``, wait for orbax to finish, then seal the step."""
         self.manager.save(step, args=ocp.args.StandardSave(_placeholders(tree)))
         self.manager.wait_until_finished()
+        seal(self.path / str(step))
 
     def latest_step(self) -> int | None:
-        return self.manager.latest_step()
+        return max(saved_steps(self.run_dir), default=None)
+
+    def intact_steps(self) -> list[int]:
+        """The steps that pass ``check``, newest first."""
+        return [s for s in reversed(saved_steps(self.run_dir)) if damage(self.path / str(s))
+                is None]
+
+    def check(self, step: int) -> None:
+        """Raise ``CheckpointError`` naming the step, the damaged file and the way out, unless
+        every file of ``step`` is as it was saved."""
+        problem = damage(self.path / str(step))
+        if problem is not None:
+            raise CheckpointError(
+                f"checkpoint {step} in {self.path} is damaged: {problem}; resume from the "
+                f"newest intact one with: python -m trafjax.train --resume {self.run_dir} "
+                "--fallback")
+
+    def remove(self, step: int) -> None:
+        """Delete the folder of ``step`` (a damaged one, before the run recomputes it)."""
+        shutil.rmtree(self.path / str(step))
+        self.manager.reload()
 
     def restore(self, template, step: int | None = None):
-        """Restore into the structure (and dtypes) of ``template``; the latest step by default."""
+        """Restore into the structure (and dtypes) of ``template``; the latest step by default.
+        The step's files are checked against its manifest first."""
         step = self.latest_step() if step is None else step
         if step is None:
-            raise FileNotFoundError(f"no checkpoint in {self.path}")
+            raise CheckpointError(f"no checkpoint in {self.path}")
+        self.check(step)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _placeholders(template))
-        restored = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        try:
+            restored = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        except Exception as err:  # orbax's errors are many and multi-line: one line here
+            raise CheckpointError(f"checkpoint {step} in {self.path} cannot be restored into "
+                                  f"this run's state: {one_line(err)}") from None
         return jax.tree.map(lambda t, r: t if _is_empty(t) else r, template, restored)
 
     def close(self) -> None:
         self.manager.close()
+
+
+def recorded_name(run_dir: Path) -> str | None:
+    """The experiment name in a folder's ``config.json``, if it has a readable one."""
+    try:
+        return str(json.loads((run_dir / "config.json").read_text())["experiment"]["name"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def check_fresh_folder(run_dir: Path, experiment_name: str, overwrite: bool) -> None:
+    """Refuse (``RunFolderError``) a fresh run in ``run_dir`` where it would mix with or destroy
+    what is there: a file in the way, or a non-empty folder unless ``overwrite``."""
+    existing = next((p for p in (run_dir, *run_dir.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise RunFolderError(f"{existing} is a file, not a folder; choose another --out")
+    if overwrite or not run_dir.is_dir() or not any(run_dir.iterdir()):
+        return
+    name = recorded_name(run_dir)
+    if name == experiment_name:
+        raise RunFolderError(f"{run_dir} already holds a run of {name}; continue it with "
+                             f"--resume {run_dir}, or start it afresh with --overwrite")
+    held = f"a run of {name}" if name else "other files"
+    raise RunFolderError(f"{run_dir} is not empty (it holds {held}); choose another --out, or "
+                         "give --overwrite to remove a run's own files there and start afresh")
+
+
+def clear_run_files(run_dir: Path) -> None:
+    """Remove a run's own files (``RUN_FILES`` and ``checkpoints/``); other files stay."""
+    for name in RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    if (run_dir / "checkpoints").is_dir():
+        shutil.rmtree(run_dir / "checkpoints")
+
+
+def open_checkpoints(run_dir: Path) -> Checkpointer:
+    """The checkpoints of a run folder that holds some (else ``RunFolderError``, creating
+    nothing)."""
+    if not saved_steps(run_dir):
+        raise RunFolderError(f"{run_dir} holds no checkpoint (checkpoints/ is empty or missing); "
+                             f"start the run afresh with --exp NAME --out {run_dir} --overwrite")
+    return Checkpointer(run_dir)
+
+
+def write_rows(path: Path, rows: list[dict]) -> None:
+    """Append ``rows`` to the CSV file ``path`` in one write (with a header if it is new)."""
+    block = io.StringIO()
+    writer = csv.DictWriter(block, fieldnames=list(rows[0]))
+    if not path.exists():
+        writer.writeheader()
+    writer.writerows(rows)
+    with path.open("a", newline="") as f:
+        f.write(block.getvalue())
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The rows of a CSV file (none if it does not exist)."""
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def logged_progress(path: Path, upto: int, seeds: int) -> tuple[int, dict]:
+    """For a resume: (the last iteration in ``metrics.csv``, name -> (seeds,) bool: the metric
+    was finite for that seed in a row up to iteration ``upto``, ``runner.first_bad_metric``'s
+    ``started``)."""
+    try:
+        rows = read_rows(path)
+        started = {}
+        for r in (r for r in rows if int(r["iteration"]) <= upto):
+            for name, text in r.items():
+                if name not in ("iteration", "seed", "wall_s") and math.isfinite(float(text)):
+                    started.setdefault(name, np.zeros(seeds, bool))[int(r["seed"])] = True
+        return max((int(r["iteration"]) for r in rows), default=0), started
+    except (ValueError, KeyError, TypeError, IndexError) as err:
+        raise RunFolderError(f"{path} is damaged ({one_line(err)})") from None

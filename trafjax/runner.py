@@ -5,14 +5,25 @@ bar, ``metrics.csv``, orbax checkpoints, resume, and plots at the end.
 The host sees the run only between chunks; inside a chunk everything (env steps, buffer writes,
 updates) is one XLA program. Chunking does not change the result: a run resumed from a checkpoint
 ends exactly where an uninterrupted run from the same seed does.
+
+No silent wrong answers, no lost data. Every check (config, env, seed, the run folder) happens
+before anything is written; a fresh run refuses a non-empty folder unless ``overwrite``, which
+removes only a run's own files (``RUN_FILES``, ``checkpoints/``). After each chunk the training
+states and metrics are checked for non-finite values (``NonFiniteError``; that state is not
+checkpointed). SIGINT / SIGTERM stop the run at the next chunk boundary with a checkpoint
+(``Interrupted``). A resume never rewrites ``metrics.csv``: it appends the rows it lacks.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
 import math
+import signal
+import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -22,13 +33,44 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from trafjax.checkpoint import Checkpointer
+from trafjax.checkpoint import (
+    Checkpointer,
+    CheckpointError,
+    RunFolderError,
+    check_fresh_folder,
+    clear_run_files,
+    damage,
+    logged_progress,
+    one_line,
+    open_checkpoints,
+    saved_steps,
+    write_rows,
+)
 from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
 from trafjax.experiments import Experiment, algorithm_module, from_dict
+from trafjax.fileio import atomic_path, write_text_atomic
 from trafjax.rl.trainer import Trainer, policy_episode
+from trafjax.validation import ValidationError
 
 TARGET_CHUNKS = 25  # about this many progress / log / checkpoint points per run
+SEED_LIMIT = 2**31  # seeds are 0 <= seed < SEED_LIMIT (larger ones would wrap in a PRNG key)
+EPISODE_STATISTICS = ("mean_return", "policy_return", "eval_return")
+"""Metrics that are NaN in an iteration where no episode ended (never infinite)."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class NonFiniteError(RuntimeError):
+    """Training produced a non-finite metric or state: printed as one line, exit status 1."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Training stopped by SIGINT or SIGTERM (``signum``); the message says where and how to
+    resume."""
+
+    def __init__(self, signum: int, message: str):
+        super().__init__(message)
+        self.signum = signum
 
 
 @dataclasses.dataclass
@@ -51,7 +93,18 @@ class Run:
         return jax.jit(init)(keys, self.trainer.default_hparams)
 
 
+def check_seed(seed) -> None:
+    """Raise ``ValidationError`` unless ``seed`` is an integer in [0, SEED_LIMIT)."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not (
+            0 <= seed < SEED_LIMIT):
+        raise ValidationError(f"seed {seed}: must be an integer in [0, {SEED_LIMIT - 1}] "
+                              "(a PRNG key holds 32 bits)")
+
+
 def build(experiment: Experiment, seed: int = 0) -> Run:
+    """The env, env params and trainer of ``experiment``: every config check happens here,
+    before anything is compiled or written."""
+    check_seed(seed)
     env, env_params = make(experiment.env, **experiment.env_options)
     if experiment.env_params:
         try:
@@ -62,24 +115,40 @@ def build(experiment: Experiment, seed: int = 0) -> Run:
     return Run(experiment, env, env_params, trainer, seed)
 
 
-def load_run(run_dir: str | Path) -> Run:
-    """Rebuild the ``Run`` of a run folder from its ``config.json``."""
+def read_config(run_dir: str | Path) -> tuple[Experiment, int]:
+    """The experiment and seed recorded in a run folder's ``config.json``; ``RunFolderError``
+    if there is none or it is damaged (invalid JSON, missing keys, wrong types)."""
     path = Path(run_dir) / "config.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{run_dir} is not a run folder (no config.json)")
-    saved = json.loads(path.read_text())
-    exp = saved["experiment"]
-    raw = {"algorithm": exp["algorithm"], "env": exp["env"], "config": exp["config"],
-           "env_options": exp["env_options"], "env_params": exp["env_params"],
-           "seeds": exp["seeds"], "description": exp["description"]}
-    return build(from_dict(exp["name"], raw, []), saved["seed"])
+        raise RunFolderError(f"{run_dir} is not a run folder (no config.json)")
+    try:
+        saved = json.loads(path.read_text())
+        exp, seed = saved["experiment"], saved["seed"]
+        raw = {key: exp[key] for key in ("algorithm", "env", "config", "env_options",
+                                         "env_params", "seeds", "description")}
+        check_seed(seed)
+        return from_dict(exp["name"], raw, []), seed
+    except KeyError as err:
+        raise RunFolderError(f"{path} is damaged (no {err} entry)") from None
+    except (ValueError, TypeError, AttributeError) as err:
+        raise RunFolderError(f"{path} is damaged ({one_line(err)})") from None
+
+
+def load_run(run_dir: str | Path) -> Run:
+    """Rebuild the ``Run`` of a run folder from its ``config.json``."""
+    return build(*read_config(run_dir))
+
+
+def checkpoint_tree(states, chunk: int = 0, wall_s: float = 0.0) -> dict:
+    """What a checkpoint holds: the training states, the chunks done and the wall time (s)."""
+    return {"states": states, "chunk": chunk, "wall_s": wall_s}
 
 
 def restore_final_states(run: Run, run_dir: str | Path):
     """The training states of the last checkpoint of a run folder (leading seed axis)."""
-    ckpt = Checkpointer(run_dir)
+    ckpt = open_checkpoints(Path(run_dir))
     try:
-        saved = ckpt.restore({"states": run.init_states(), "chunk": 0, "wall_s": 0.0})
+        saved = ckpt.restore(checkpoint_tree(run.init_states()))
     finally:
         ckpt.close()
     return saved["states"]
@@ -125,64 +194,183 @@ def metric_rows(metrics: dict, first_iteration: int, wall_s: float,
     return rows
 
 
-def write_rows(path: Path, rows: list[dict]) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        if new:
-            writer.writeheader()
-        writer.writerows(rows)
+def start_fresh(run: Run, run_dir: Path, overwrite: bool):
+    """Check the folder, and only then clear it (``overwrite``) and write ``config.json``;
+    -> the initial states."""
+    check_fresh_folder(run_dir, run.experiment.name, overwrite)
+    states = run.init_states()
+    if overwrite and run_dir.is_dir():
+        clear_run_files(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(run_dir / "config.json", json.dumps(
+        {"experiment": run.experiment.to_json(), "seed": run.seed,
+         "num_iterations": run.trainer.num_iterations,
+         "steps_per_iteration": run.trainer.steps_per_iteration}, indent=2))
+    return states
 
 
-def truncate_metrics(path: Path, last_iteration: int) -> None:
-    """Drop rows after ``last_iteration`` (written after the checkpoint a resume starts from)."""
-    if not path.exists():
+def restore_point(run: Run, run_dir: Path, ckpt: Checkpointer, fallback: bool):
+    """(states, chunks done, wall s) of the newest checkpoint; with ``fallback`` of the newest
+    intact one (newer damaged ones are removed: the resumed run recomputes them)."""
+    if read_config(run_dir) != (run.experiment, run.seed):
+        raise RunFolderError(f"{run_dir} holds a run configured otherwise; a resume continues "
+                             "it as configured (start a new run to change it)")
+    step = ckpt.latest_step()
+    if fallback:
+        intact = ckpt.intact_steps()
+        if not intact:
+            raise CheckpointError(f"no intact checkpoint in {ckpt.path}; start the run afresh "
+                                  "with --overwrite")
+        for newer in (s for s in saved_steps(run_dir) if s > intact[0]):
+            print(f"note: checkpoint {newer} is damaged ({damage(ckpt.path / str(newer))}); "
+                  f"removed it, resuming from checkpoint {intact[0]}", file=sys.stderr)
+            ckpt.remove(newer)
+        step = intact[0]
+    saved = ckpt.restore(checkpoint_tree(run.init_states()), step)
+    return saved["states"], int(saved["chunk"]), float(saved["wall_s"])
+
+
+@jax.jit
+def finite_per_seed(states) -> jnp.ndarray:
+    """(seeds,) bool: every floating-point leaf of a seed's training state is finite (one fused
+    reduction over the leaves)."""
+    leaves = jax.tree.leaves(states)
+    flags = [jnp.ones(leaves[0].shape[0], bool)] + [
+        jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1) for x in leaves
+        if jnp.issubdtype(x.dtype, jnp.floating)]
+    return jnp.all(jnp.stack(flags), axis=0)
+
+
+def first_bad_metric(metrics: dict, started: dict):
+    """-> ((iteration in chunk, seed, name, value) of the first metric that must be finite and
+    is not, or None; the updated ``started``).
+
+    Episode statistics (``EPISODE_STATISTICS``) may be NaN in any iteration; the others (TD3's
+    and the hierarchy's update losses are NaN before the first update) until their first finite
+    value for that seed (``started``: name -> (seeds,) bool, carried from chunk to chunk).
+    Infinities are never allowed."""
+    found, started = [], dict(started)
+    for name, value in metrics.items():
+        v = np.asarray(value, np.float64)
+        finite = np.isfinite(v)
+        if name in EPISODE_STATISTICS:
+            bad = np.isinf(v)
+        else:
+            before = started.get(name, np.zeros(v.shape[0], bool))
+            bad = ~finite & (np.isinf(v) | before[:, None] | np.logical_or.accumulate(finite, 1))
+            started[name] = before | finite.any(axis=1)
+        if bad.any():
+            i, s = np.argwhere(bad.T)[0]
+            found.append((int(i), int(s), name, float(v[s, i])))
+    return min(found, default=None), started
+
+
+def non_finite(metrics: dict, evals, states, started: dict, first_iteration: int):
+    """-> (what is non-finite after a chunk, as one line, or None; the updated ``started``):
+    a metric, the periodic evaluation, or the training states' parameters."""
+    found, started = first_bad_metric(metrics, started)
+    if found is not None:
+        i, s, name, value = found
+        return (f"training diverged at iteration {first_iteration + i + 1} (seed {s}): "
+                f"{name} = {value:g}"), started
+    last = first_iteration + next(iter(metrics.values())).shape[1]
+    if evals is not None and not np.isfinite(evals).all():
+        s = int(np.argmin(np.isfinite(evals)))
+        return (f"training diverged at iteration {last} (seed {s}): eval_return = "
+                f"{float(evals[s]):g}"), started
+    finite = np.asarray(finite_per_seed(states))
+    if not finite.all():
+        return (f"training diverged by iteration {last} (seed {int(np.argmin(finite))}): "
+                "parameters are not finite"), started
+    return None, started
+
+
+@contextlib.contextmanager
+def stop_requests(run_dir: Path):
+    """Inside the block the first SIGINT / SIGTERM only records its number in the yielded dict's
+    ``"signum"`` (the loop stops at the next chunk boundary, with a checkpoint) and a second
+    raises ``Interrupted`` at once; the previous handlers are restored after. Signals reach the
+    main thread only: elsewhere nothing is installed."""
+    request = {"signum": None}
+
+    def handle(signum, frame):
+        if request["signum"] is not None:
+            raise Interrupted(signum, "aborted at once; resume from the last checkpoint with: "
+                              f"python -m trafjax.train --resume {run_dir}")
+        request["signum"] = signum
+
+    if threading.current_thread() is not threading.main_thread():
+        yield request
         return
-    with path.open() as f:
-        rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= last_iteration]
-    path.unlink()
-    if rows:
-        write_rows(path, rows)
+    previous = {s: signal.signal(s, handle) for s in STOP_SIGNALS}
+    try:
+        yield request
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
 
 
-def train(experiment: Experiment, run_dir: str | Path, seed: int = 0, *, resume: bool = False,
-          progress: bool = True, checkpoint_every: int = 5, stop_after_chunks: int | None = None):
+def latest_return(metrics: dict, last: float) -> float:
+    """The progress bar's return: the mean over seeds of the chunk's last finite returns."""
+    returns = np.asarray(metrics["mean_return"])
+    if not np.isfinite(returns).any():
+        return last
+    final = returns[:, -1]
+    return float(np.nanmean(final if np.isfinite(final).any() else returns))
+
+
+def train(experiment: Experiment | Run, run_dir: str | Path, seed: int = 0, *,
+          resume: bool = False, overwrite: bool = False, fallback: bool = False,
+          progress: bool = True, checkpoint_every: int = 5,
+          stop_after_chunks: int | None = None):
     """Run (or resume) an experiment into ``run_dir``; returns (Run, final states).
 
-    ``stop_after_chunks`` stops early (as an interruption would), for testing resume.
+    ``experiment`` may be the ``Run`` already built from it and ``seed`` (the CLI builds first,
+    so that a config error is reported before the folder is touched). A fresh run refuses a
+    non-empty folder unless ``overwrite``; ``resume`` continues from the newest checkpoint
+    (``fallback``: the newest intact one). Raises ``RunFolderError`` / ``CheckpointError``
+    before writing anything, ``NonFiniteError`` when training diverges, ``Interrupted`` on
+    SIGINT / SIGTERM (after checkpointing the chunk boundary). ``stop_after_chunks`` stops
+    early (as an interruption would), for testing resume.
     """
+    run = experiment if isinstance(experiment, Run) else build(experiment, seed)
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    run = build(experiment, seed)
+    if resume:
+        ckpt = open_checkpoints(run_dir)
+        try:
+            states, start_chunk, wall_before = restore_point(run, run_dir, ckpt, fallback)
+        except BaseException:
+            ckpt.close()
+            raise
+    else:
+        states, start_chunk, wall_before = start_fresh(run, run_dir, overwrite), 0, 0.0
+        ckpt = Checkpointer(run_dir)
+    try:
+        with stop_requests(run_dir) as request:
+            states = train_chunks(run, run_dir, ckpt, states, start_chunk, wall_before, request,
+                                  progress, checkpoint_every, stop_after_chunks)
+    finally:
+        ckpt.close()
+    return run, states
+
+
+def train_chunks(run: Run, run_dir: Path, ckpt: Checkpointer, states, start_chunk: int,
+                 wall_before: float, request: dict, progress: bool,
+                 checkpoint_every: int, stop_after_chunks: int | None):
+    """The loop of ``train`` from chunk ``start_chunk``: run, check, log, checkpoint."""
     trainer = run.trainer
     length = chunk_length(trainer.num_iterations)
     num_chunks = trainer.num_iterations // length
-    states = run.init_states()
-    ckpt = Checkpointer(run_dir)
-    if not resume and ckpt.latest_step() is not None:
-        ckpt.close()
-        raise FileExistsError(f"{run_dir} already holds a run; continue it with --resume "
-                              "or choose another --out")
-    start_chunk, wall_before = 0, 0.0
-    if resume and ckpt.latest_step() is not None:
-        saved = ckpt.restore({"states": states, "chunk": 0, "wall_s": 0.0})
-        states, start_chunk, wall_before = saved["states"], int(saved["chunk"]), float(
-            saved["wall_s"])
-        truncate_metrics(run_dir / "metrics.csv", start_chunk * length)
-    else:
-        (run_dir / "metrics.csv").unlink(missing_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(
-            {"experiment": experiment.to_json(), "seed": seed,
-             "num_iterations": trainer.num_iterations,
-             "steps_per_iteration": trainer.steps_per_iteration}, indent=2))
+    metrics_path = run_dir / "metrics.csv"
+    last_logged, started = logged_progress(metrics_path, start_chunk * length, run.num_seeds)
     chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, length), axis_name=SYNC_AXIS),
                     donate_argnums=0)
     evaluate = make_evaluator(run)
-    total_steps = trainer.num_iterations * trainer.steps_per_iteration
-    bar = tqdm(total=total_steps, initial=start_chunk * length * trainer.steps_per_iteration,
-               unit="step", unit_scale=True, disable=not progress, desc=experiment.name)
-    t0 = time.perf_counter()
-    last_return = float("nan")
+    steps = length * trainer.steps_per_iteration
+    bar = tqdm(total=trainer.num_iterations * trainer.steps_per_iteration,
+               initial=start_chunk * steps, unit="step", unit_scale=True,
+               disable=not progress, desc=run.experiment.name)
+    t0, last_return, saved_at = time.perf_counter(), float("nan"), start_chunk * length
     try:
         for c in range(start_chunk, num_chunks):
             if stop_after_chunks is not None and c - start_chunk >= stop_after_chunks:
@@ -191,23 +379,31 @@ def train(experiment: Experiment, run_dir: str | Path, seed: int = 0, *, resume:
             states, metrics = chunk(states)
             metrics = jax.device_get(metrics)
             evals = None if evaluate is None else np.asarray(
-                evaluate(states, jax.random.PRNGKey(seed + 1_000_003 * (c + 1))))
+                evaluate(states, jax.random.PRNGKey(run.seed + 1_000_003 * (c + 1))))
             wall = wall_before + time.perf_counter() - t0
-            write_rows(run_dir / "metrics.csv", metric_rows(metrics, c * length, wall, evals))
-            returns = np.asarray(metrics["mean_return"])
-            if np.isfinite(returns).any():
-                last_return = float(np.nanmean(returns[:, -1])) if np.isfinite(
-                    returns[:, -1]).any() else float(np.nanmean(returns))
-            steps = length * trainer.steps_per_iteration
+            problem, started = non_finite(metrics, evals, states, started, c * length)
+            if problem is not None:
+                kept = f"the checkpoint of iteration {saved_at} is intact" if saved_at else \
+                    "no checkpoint was saved"
+                raise NonFiniteError(f"{problem}; stopped without checkpointing it ({kept}); "
+                                     "change the config and start a new run")
+            rows = [r for r in metric_rows(metrics, c * length, wall, evals)
+                    if r["iteration"] > last_logged]
+            if rows:
+                write_rows(metrics_path, rows)
+            last_return = latest_return(metrics, last_return)
             bar.update(steps)
             bar.set_postfix(ret=f"{last_return:.4g}",
                             sps=f"{steps * run.num_seeds / (time.perf_counter() - t_chunk):.3g}")
-            if (c + 1) % checkpoint_every == 0 or c + 1 == num_chunks:
-                ckpt.save(c + 1, {"states": states, "chunk": c + 1, "wall_s": wall})
+            if request["signum"] or (c + 1) % checkpoint_every == 0 or c + 1 == num_chunks:
+                ckpt.save(c + 1, checkpoint_tree(states, c + 1, wall))
+                saved_at = (c + 1) * length
+            if request["signum"]:
+                raise Interrupted(request["signum"], f"interrupted at iteration {saved_at}; resume "
+                                  f"with: python -m trafjax.train --resume {run_dir}")
     finally:
         bar.close()
-        ckpt.close()
-    return run, states
+    return states
 
 
 def summary(run_dir: str | Path) -> dict:
@@ -218,8 +414,8 @@ def summary(run_dir: str | Path) -> dict:
     last = max(int(r["iteration"]) for r in rows)
     final = [r for r in rows if int(r["iteration"]) == last]
     seeds = sorted({int(r["seed"]) for r in rows})
-    returns = [nan_forward_fill([float(r[column]) for r in rows if int(r["seed"]) == s])[-1]
-               for s in seeds]
+    returns = [float(nan_forward_fill([float(r[column]) for r in rows
+                                       if int(r["seed"]) == s])[-1]) for s in seeds]
     out = {"iterations": last, "env_steps": float(final[0]["env_steps"]),
            "wall_s": float(final[0]["wall_s"]), "final_mean_return": returns}
     if "eval_return" in rows[0]:
@@ -290,7 +486,8 @@ def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None,
     if own:
         fig.tight_layout()
         if path is not None:
-            fig.savefig(path)
+            with atomic_path(path) as tmp:
+                fig.savefig(tmp)
         plt.close(fig)
     return ax
 
