@@ -49,7 +49,7 @@ class PPOConfig(RolloutBudget):
     lr: float = checked(5e-4, POSITIVE)
     max_grad_norm: float = checked(0.5, POSITIVE)
     reward_scale: float = checked(0.01, POSITIVE)  # rewards are multiplied by this for the targets
-    init_log_std: float = checked(-0.5, FINITE)  # of the raw action in [-1, 1]
+    init_log_std: float = checked(-0.5, FINITE)  # of the raw action, in half-ranges of the box
     policy_hidden: tuple[int, ...] = checked((100, 50, 25), POSITIVE_INT, "units")
     value_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
     activation: nets.Activation = "tanh"
