@@ -80,7 +80,7 @@ def test_worker_reward_gradient_is_finite_at_a_reached_goal():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"variant": "feudal"}, "variant must be one of"),
+    ({"variant": "feudal"}, "variant = 'feudal': must be one of"),
     ({"variant": "hrl", "dynamic_lambda": True}, "dynamic_lambda needs"),
     ({"manager_actor_period": 15}, "multiple of meta_period"),
     ({"steps_per_iter": 30}, "steps_per_iter"),

@@ -39,13 +39,13 @@ def test_range_describes_and_holds():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"length": float("nan")}, "road.length = nan: must be a finite number > 0"),
+    ({"length": float("nan")}, "road.length = nan: must be a finite number in (0, 50000]"),
     ({"length": -260.0}, "road.length = -260"),
     ({"num_vehicles": 100, "length": 260.0}, "100 vehicles x 5 m = 500 m"),
     ({"num_vehicles": 0}, "num_slots = 0"),
     ({"dt": 0.0}, "dt = 0: must be a finite number in (0, 2]"),
     ({"noise": float("nan")}, "noise = nan"),
-    ({"human": {"a": 0.0}}, "human.a = 0: must be a finite number > 0"),
+    ({"human": {"a": 0.0}}, "human.a = 0: must be a finite number >= 0.01"),
     ({"num_av": 30}, "num_av = 30"),
 ])
 def test_ring_builder_refuses_bad_values_in_one_line(kwargs, message):

@@ -50,16 +50,22 @@ class Range:
         return kind
 
     def holds(self, value) -> bool:
+        """Whether ``value`` is allowed. Non-integer values are judged as the float32 the
+        simulator computes with: 1e-300 is 0 there, and 1e39 is infinite."""
         try:
-            x = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
+            with np.errstate(over="ignore"):
+                x = np.asarray(value, dtype=np.float64 if self.integer else np.float32)
+        except (TypeError, ValueError, OverflowError):
             return False
         if x.dtype == object or not np.all(np.isfinite(x)):
             return False
-        if isinstance(value, bool) or np.asarray(value).dtype == bool:
+        if x.size == 0:
+            return True  # an empty tuple (e.g. no hidden layers) has nothing out of range
+        kind = np.asarray(value).dtype
+        if isinstance(value, bool) or kind == np.bool_:
             return False
-        if self.integer and not np.all(x == np.round(x)):
-            return False
+        if self.integer and not np.issubdtype(kind, np.integer):
+            return False  # 2.0 is not a count: it would fail later, where a shape is built
         if self.low is not None and not np.all(x > self.low if self.low_open else x >= self.low):
             return False
         return self.high is None or bool(np.all(x < self.high if self.high_open

@@ -16,8 +16,10 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from trafjax.validation import NEGATIVE, NON_NEGATIVE, POSITIVE, Validated, checked, fail
+from trafjax.validation import NEGATIVE, NON_NEGATIVE, POSITIVE, Range, Validated, checked, fail
 
+SPEED = Range(0.0, 100.0, low_open=True)  # m/s, a desired or maximum speed (360 km/h at most)
+AT_LEAST_CM_S2 = Range(0.01)  # m/s^2: IDM divides by sqrt(a b); below 1 cm/s^2 is not a driver
 MIN_GAP = 1e-3  # m, gaps are floored here before any division (DESIGN principle 8)
 
 
@@ -25,10 +27,10 @@ MIN_GAP = 1e-3  # m, gaps are floored here before any division (DESIGN principle
 class IDMParams(Validated):
     """Intelligent Driver Model (Treiber et al.; thesis Ch. 2.1). Defaults: Flow's ring."""
 
-    v0: float = checked(30.0, POSITIVE, "m/s")  # desired speed
+    v0: float = checked(30.0, SPEED, "m/s")  # desired speed
     T: float = checked(1.0, NON_NEGATIVE, "s")  # desired time headway
-    a: float = checked(1.0, POSITIVE, "m/s^2")  # maximum acceleration
-    b: float = checked(1.5, POSITIVE, "m/s^2")  # comfortable deceleration
+    a: float = checked(1.0, AT_LEAST_CM_S2, "m/s^2")  # maximum acceleration
+    b: float = checked(1.5, AT_LEAST_CM_S2, "m/s^2")  # comfortable deceleration
     delta: float = checked(4.0, POSITIVE)  # acceleration exponent
     s0: float = checked(2.0, NON_NEGATIVE, "m")  # jam distance
 
@@ -48,7 +50,7 @@ def idm_accel(p: IDMParams, v, v_lead, gap, dt=None):
 class OVMParams(Validated):
     """Optimal Velocity Model (Bando et al.) with a relative-velocity term. Defaults: Flow."""
 
-    v0: float = checked(30.0, POSITIVE, "m/s")  # maximum speed v_max
+    v0: float = checked(30.0, SPEED, "m/s")  # maximum speed v_max
     alpha: float = checked(1.0, NON_NEGATIVE, "1/s")  # gain on V(h) - v
     beta: float = checked(1.0, NON_NEGATIVE, "1/s")  # gain on v_lead - v
     h_st: float = checked(2.0, NON_NEGATIVE, "m")  # stopping headway
@@ -71,7 +73,7 @@ def ovm_accel(p: OVMParams, v, v_lead, gap, dt=None):
 class BandoFTLParams(Validated):
     """Bando optimal velocity plus follow-the-leader term. Defaults: Flow."""
 
-    v0: float = checked(32.0, POSITIVE, "m/s")  # maximum speed v_max
+    v0: float = checked(32.0, SPEED, "m/s")  # maximum speed v_max
     alpha: float = checked(0.5, NON_NEGATIVE, "1/s")  # gain on V(h) - v
     beta: float = checked(20.0, NON_NEGATIVE, "m^2/s")  # gain on (v_lead - v)/h^2
     h_st: float = checked(2.0, POSITIVE, "m")  # headway scale
@@ -90,7 +92,7 @@ def bando_ftl_accel(p: BandoFTLParams, v, v_lead, gap, dt=None):
 class GippsParams(Validated):
     """Gipps (1981) safe-speed model. Decelerations are negative numbers, as in Flow."""
 
-    v0: float = checked(30.0, POSITIVE, "m/s")  # desired speed
+    v0: float = checked(30.0, SPEED, "m/s")  # desired speed
     acc: float = checked(1.5, POSITIVE, "m/s^2")  # maximum acceleration
     b: float = checked(-1.0, NEGATIVE, "m/s^2")  # own maximum deceleration (negative)
     b_l: float = checked(-1.0, NEGATIVE, "m/s^2")  # the leader's, as estimated (negative)

@@ -28,6 +28,7 @@ from trafjax.validation import (
 )
 
 Topology = Literal["ring", "open", "platoon"]
+MAX_LENGTH = 50_000.0  # m: float32 positions keep 4 mm resolution up to here
 MAX_INFLOW = 20_000.0  # veh/h per lane; road capacity is about 2000-2500
 
 
@@ -58,7 +59,7 @@ class Network:
 class RoadParams(Validated):
     """Traced road constants. Unused fields (an inflow on a ring) are simply ignored."""
 
-    length: float = checked(260.0, POSITIVE, "m")  # ring circumference or open-road length
+    length: float = checked(260.0, Range(0.0, MAX_LENGTH, low_open=True), "m")  # ring / road
     limit_starts: jnp.ndarray = checked(lambda: jnp.zeros(1), NON_NEGATIVE, "m")  # (K,) increasing
     limit_speeds: jnp.ndarray = checked(lambda: jnp.full(1, 30.0), POSITIVE, "m/s")  # (K,)
     inflow_rate: float = checked(0.0, Range(0.0, MAX_INFLOW), "veh/h")  # entering at x = 0

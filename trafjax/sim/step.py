@@ -22,7 +22,8 @@ from trafjax.validation import NON_NEGATIVE, POSITIVE, Range, Validated, checked
 
 AVController = Literal["human", "external", "follower_stopper", "pi_saturation"]
 NoiseForm = Literal["sqrt_dt", "unscaled"]
-MAX_DT = 2.0  # s, the longest step accepted: the thesis's scenarios use 0.1 to 0.5 s
+MAX_DT = 2.0  # s, the longest step accepted: the thesis's scenarios use 0.1 to 1 s
+MAX_NOISE = 5.0  # m/s^2, the largest acceleration-noise std accepted (the thesis uses 0.2-0.3)
 NON_POSITIVE = Range(high=0.0)
 HUMAN_FAILSAFE_MARGIN = 0.01  # m: float32 rounding room, so a tight safe speed never overlaps
 
@@ -34,7 +35,7 @@ class SimParams(Validated):
     dt: float = checked(0.1, Range(0.0, MAX_DT, low_open=True), "s")
     road: RoadParams = struct.field(default_factory=RoadParams)
     human: Any = struct.field(default_factory=models.IDMParams)
-    noise: float = checked(0.2, NON_NEGATIVE, "m/s^2")  # human accel noise std (``NoiseForm``)
+    noise: float = checked(0.2, Range(0.0, MAX_NOISE), "m/s^2")  # human accel noise std
     limit_decel: float = checked(1.5, POSITIVE, "m/s^2")  # braking planned ahead of a lower limit
     av_accel_min: float = checked(-1.0, NON_POSITIVE, "m/s^2")
     av_accel_max: float = checked(1.0, NON_NEGATIVE, "m/s^2")
