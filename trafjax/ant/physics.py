@@ -41,6 +41,7 @@ from brax.positional import pipeline as positional_pipeline
 from brax.spring import pipeline as spring_pipeline
 
 from trafjax.ant.model import CTRL_LIMIT, FRAME_SKIP, TIMESTEP, ant_xml
+from trafjax.envs.base import finite_action
 
 Pipeline = Literal["mjx", "spring", "positional", "generalized"]
 
@@ -113,5 +114,7 @@ class AntPhysics:
 
 
 def clip_ctrl(action) -> jnp.ndarray:
-    """Action (8,) -> motor torques clipped to the +-30 N m range, float32."""
-    return jnp.clip(jnp.asarray(action, jnp.float32), -CTRL_LIMIT, CTRL_LIMIT)
+    """Action (8,) -> motor torques clipped to the +-30 N m range, float32; a non-finite entry
+    is read as ``envs.base.finite_action`` reads it (NaN -> 0, +-inf -> the bound), so a bad
+    action never reaches the physics."""
+    return finite_action(action, -CTRL_LIMIT, CTRL_LIMIT)[0]
