@@ -219,7 +219,8 @@ def test_resume_refuses_changes_to_the_run(copy, capsys, extra):
 
 
 def largest_data_file(step_dir: Path) -> Path:
-    return max((p for p in (step_dir / "default").rglob("*") if p.is_file()),
+    """The largest file of a step's array data (orbax's OCDBT data files)."""
+    return max((p for p in (step_dir / "default" / "ocdbt.process_0" / "d").iterdir()),
                key=lambda p: p.stat().st_size)
 
 

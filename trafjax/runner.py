@@ -128,6 +128,8 @@ def read_config(run_dir: str | Path) -> tuple[Experiment, int]:
                                          "env_params", "seeds", "description")}
         check_seed(seed)
         return from_dict(exp["name"], raw, []), seed
+    except OSError as err:
+        raise RunFolderError(f"{path} cannot be read ({err.strerror})") from None
     except KeyError as err:
         raise RunFolderError(f"{path} is damaged (no {err} entry)") from None
     except (ValueError, TypeError, AttributeError) as err:
@@ -210,8 +212,8 @@ def start_fresh(run: Run, run_dir: Path, overwrite: bool):
 
 
 def restore_point(run: Run, run_dir: Path, ckpt: Checkpointer, fallback: bool):
-    """(states, chunks done, wall s) of the newest checkpoint; with ``fallback`` of the newest
-    intact one (newer damaged ones are removed: the resumed run recomputes them)."""
+    """(the step a resume starts from, its restored checkpoint tree): the newest checkpoint,
+    with ``fallback`` the newest intact one."""
     if read_config(run_dir) != (run.experiment, run.seed):
         raise RunFolderError(f"{run_dir} holds a run configured otherwise; a resume continues "
                              "it as configured (start a new run to change it)")
@@ -221,13 +223,17 @@ def restore_point(run: Run, run_dir: Path, ckpt: Checkpointer, fallback: bool):
         if not intact:
             raise CheckpointError(f"no intact checkpoint in {ckpt.path}; start the run afresh "
                                   "with --overwrite")
-        for newer in (s for s in saved_steps(run_dir) if s > intact[0]):
-            print(f"note: checkpoint {newer} is damaged ({damage(ckpt.path / str(newer))}); "
-                  f"removed it, resuming from checkpoint {intact[0]}", file=sys.stderr)
-            ckpt.remove(newer)
         step = intact[0]
-    saved = ckpt.restore(checkpoint_tree(run.init_states()), step)
-    return saved["states"], int(saved["chunk"]), float(saved["wall_s"])
+    return step, ckpt.restore(checkpoint_tree(run.init_states()), step)
+
+
+def drop_damaged_after(ckpt: Checkpointer, step: int) -> None:
+    """Remove the checkpoints newer than ``step`` (damaged ones a fallback resume passed over
+    and recomputes), each with a note on stderr."""
+    for newer in (s for s in saved_steps(ckpt.run_dir) if s > step):
+        print(f"note: checkpoint {newer} is damaged ({damage(ckpt.path / str(newer))}); "
+              f"removed it, resuming from checkpoint {step}", file=sys.stderr)
+        ckpt.remove(newer)
 
 
 @jax.jit
@@ -335,34 +341,39 @@ def train(experiment: Experiment | Run, run_dir: str | Path, seed: int = 0, *,
     """
     run = experiment if isinstance(experiment, Run) else build(experiment, seed)
     run_dir = Path(run_dir)
+    length = chunk_length(run.trainer.num_iterations)
     if resume:
         ckpt = open_checkpoints(run_dir)
-        try:
-            states, start_chunk, wall_before = restore_point(run, run_dir, ckpt, fallback)
+        try:  # every check (config, checkpoint, metrics.csv) before the first change
+            step, saved = restore_point(run, run_dir, ckpt, fallback)
+            start = saved["states"], int(saved["chunk"]), float(saved["wall_s"])
+            logged = logged_progress(run_dir / "metrics.csv", start[1] * length, run.num_seeds)
+            drop_damaged_after(ckpt, step)
         except BaseException:
             ckpt.close()
             raise
     else:
-        states, start_chunk, wall_before = start_fresh(run, run_dir, overwrite), 0, 0.0
+        start, logged = (start_fresh(run, run_dir, overwrite), 0, 0.0), (0, {})
         ckpt = Checkpointer(run_dir)
     try:
         with stop_requests(run_dir) as request:
-            states = train_chunks(run, run_dir, ckpt, states, start_chunk, wall_before, request,
-                                  progress, checkpoint_every, stop_after_chunks)
+            states = train_chunks(run, run_dir, ckpt, start, logged, request, progress,
+                                  checkpoint_every, stop_after_chunks)
     finally:
         ckpt.close()
     return run, states
 
 
-def train_chunks(run: Run, run_dir: Path, ckpt: Checkpointer, states, start_chunk: int,
-                 wall_before: float, request: dict, progress: bool,
-                 checkpoint_every: int, stop_after_chunks: int | None):
-    """The loop of ``train`` from chunk ``start_chunk``: run, check, log, checkpoint."""
+def train_chunks(run: Run, run_dir: Path, ckpt: Checkpointer, start: tuple, logged: tuple,
+                 request: dict, progress: bool, checkpoint_every: int,
+                 stop_after_chunks: int | None):
+    """The loop of ``train`` from ``start`` = (states, chunks done, wall s), with ``logged`` =
+    (the last iteration in metrics.csv, ``first_bad_metric``'s ``started``): run a chunk,
+    check it, log it, checkpoint."""
+    (states, start_chunk, wall_before), (last_logged, started) = start, logged
     trainer = run.trainer
     length = chunk_length(trainer.num_iterations)
     num_chunks = trainer.num_iterations // length
-    metrics_path = run_dir / "metrics.csv"
-    last_logged, started = logged_progress(metrics_path, start_chunk * length, run.num_seeds)
     chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, length), axis_name=SYNC_AXIS),
                     donate_argnums=0)
     evaluate = make_evaluator(run)
@@ -383,14 +394,14 @@ def train_chunks(run: Run, run_dir: Path, ckpt: Checkpointer, states, start_chun
             wall = wall_before + time.perf_counter() - t0
             problem, started = non_finite(metrics, evals, states, started, c * length)
             if problem is not None:
-                kept = f"the checkpoint of iteration {saved_at} is intact" if saved_at else \
-                    "no checkpoint was saved"
+                kept = (f"the checkpoint of iteration {saved_at} is intact" if saved_at else
+                        "no checkpoint was saved")
                 raise NonFiniteError(f"{problem}; stopped without checkpointing it ({kept}); "
                                      "change the config and start a new run")
             rows = [r for r in metric_rows(metrics, c * length, wall, evals)
                     if r["iteration"] > last_logged]
             if rows:
-                write_rows(metrics_path, rows)
+                write_rows(run_dir / "metrics.csv", rows)
             last_return = latest_return(metrics, last_return)
             bar.update(steps)
             bar.set_postfix(ret=f"{last_return:.4g}",
@@ -399,8 +410,8 @@ def train_chunks(run: Run, run_dir: Path, ckpt: Checkpointer, states, start_chun
                 ckpt.save(c + 1, checkpoint_tree(states, c + 1, wall))
                 saved_at = (c + 1) * length
             if request["signum"]:
-                raise Interrupted(request["signum"], f"interrupted at iteration {saved_at}; resume "
-                                  f"with: python -m trafjax.train --resume {run_dir}")
+                raise Interrupted(request["signum"], f"interrupted at iteration {saved_at}; "
+                                  f"resume with: python -m trafjax.train --resume {run_dir}")
     finally:
         bar.close()
     return states
