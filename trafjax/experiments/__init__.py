@@ -1,4 +1,6 @@
-"""Named experiments: small TOML files in ``experiments/`` and the algorithms they name.
+"""Named experiments: small TOML files shipped in this package (``trafjax/experiments/*.toml``,
+found with ``importlib.resources``, so a wheel install works from any directory) and the
+algorithms they name.
 
 An experiment file holds the algorithm, the env (with static ``env_options`` and traced
 ``env_params`` overrides), the number of seeds and the algorithm's config::
@@ -17,12 +19,14 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.resources
 import tomllib
 import typing
 from pathlib import Path
 from typing import Any
 
-EXPERIMENTS_DIR = Path(__file__).resolve().parents[1] / "experiments"
+EXPERIMENTS = importlib.resources.files(__name__)
+"""The shipped experiment files (a ``Traversable``: a folder, or a folder inside a zip)."""
 
 ALGORITHMS = {
     "ppo": ("trafjax.rl.ppo", "PPOConfig"),
@@ -68,18 +72,29 @@ def config_class(name: str):
 
 
 def available() -> list[str]:
-    return sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.toml"))
+    return sorted(p.name.removesuffix(".toml") for p in EXPERIMENTS.iterdir()
+                  if p.name.endswith(".toml"))
 
 
 def load(name: str, overrides: list[str] | None = None) -> Experiment:
-    """Load ``experiments/<name>.toml`` (or a path to a .toml file) and apply ``overrides``."""
+    """Load the shipped experiment ``name`` (or a path to a .toml file) and apply
+    ``overrides``."""
     path = Path(name)
-    if path.suffix != ".toml":
-        path = EXPERIMENTS_DIR / f"{name}.toml"
-    if not path.is_file():
-        raise ExperimentError(f"unknown experiment {name!r}; available: {', '.join(available())}")
-    raw = tomllib.loads(path.read_text())
-    return from_dict(path.stem, raw, overrides or [])
+    if path.suffix == ".toml":
+        if not path.is_file():
+            raise ExperimentError(f"no experiment file {name}")
+        text, stem = path.read_text(), path.stem
+    else:
+        resource = EXPERIMENTS / f"{name}.toml"
+        if not resource.is_file():
+            raise ExperimentError(f"unknown experiment {name!r}; available: "
+                                  f"{', '.join(available())}")
+        text, stem = resource.read_text(), name
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ExperimentError(f"{name}: not a valid TOML file ({err})") from None
+    return from_dict(stem, raw, overrides or [])
 
 
 def from_dict(name: str, raw: dict, overrides: list[str]) -> Experiment:
