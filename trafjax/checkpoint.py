@@ -138,6 +138,7 @@ class Checkpointer:
         seal(self.path / str(step))
 
     def latest_step(self) -> int | None:
+        """The newest step folder, intact or not (None if there is none)."""
         return max(saved_steps(self.run_dir), default=None)
 
     def intact_steps(self) -> list[int]:
