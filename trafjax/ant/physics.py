@@ -27,21 +27,29 @@ may overlap walls.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
+import warnings
 from typing import Literal
 
 import jax
 import jax.numpy as jnp
 import mujoco
-from brax.generalized import pipeline as generalized_pipeline
-from brax.io import mjcf
-from brax.mjx import pipeline as mjx_pipeline
-from brax.positional import pipeline as positional_pipeline
-from brax.spring import pipeline as spring_pipeline
 
 from trafjax.ant.model import CTRL_LIMIT, FRAME_SKIP, TIMESTEP, ant_xml
 from trafjax.envs.base import finite_action
+
+# MJX prints "Failed to import warp" twice when the optional NVIDIA Warp backend is absent (it is
+# not used on CPU), and Brax warns on every model load that its pipelines are unmaintained (see
+# docs/ant_physics.md for what trafjax takes from Brax and from MJX): neither is actionable.
+with contextlib.redirect_stdout(io.StringIO()):
+    from brax.generalized import pipeline as generalized_pipeline
+    from brax.io import mjcf
+    from brax.mjx import pipeline as mjx_pipeline
+    from brax.positional import pipeline as positional_pipeline
+    from brax.spring import pipeline as spring_pipeline
 
 Pipeline = Literal["mjx", "spring", "positional", "generalized"]
 
@@ -56,7 +64,8 @@ PIPELINES = {
 @functools.cache
 def system(pipeline: Pipeline):
     """The Brax ``System`` of the ant for ``pipeline`` (cached; physics timestep set)."""
-    with jax.ensure_compile_time_eval():  # concrete arrays even when first built under jit
+    with jax.ensure_compile_time_eval(), warnings.catch_warnings():  # concrete arrays under jit
+        warnings.filterwarnings("ignore", message="Brax System, piplines and environments")
         sys = mjcf.loads(ant_xml())
         substeps = PIPELINES[pipeline][1]
         sys = sys.tree_replace({"opt.timestep": TIMESTEP / substeps})
