@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from tasks import PointMass, linear_policy_return, policy_return
 
-from trafjax.rl.ppo import PPOConfig, gae, make_train
+from trafjax.rl.ppo import PPOConfig, make_train
+from trafjax.rl.rollout import gae
 
 
 def gae_loop(rewards, values, next_values, terminated, dones, gamma, lam):

@@ -22,10 +22,9 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
-from trafjax.rl import networks as nets
+from trafjax.rl.actions import box_bounds, scale_action
 from trafjax.rl.es import (
     PopulationBudget,
     antithetic_members,
@@ -84,14 +83,14 @@ def ars_step(r_plus, r_minus, deltas, b: int):
 def make_train(config: ARSConfig, env, env_params) -> Trainer:
     check_config_type(config, ARSConfig)
     space = env.action_space(env_params)
-    low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+    low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
     n, steps = config.num_directions, config.steps_per_iteration
 
     def apply(m, obs_stats: RunningStats, obs):
         """Action (act_dim,) in env units of the policy matrix m at observation obs."""
         obs = obs_stats.normalize(obs) if config.normalize_obs else obs
-        return nets.scale_action(m @ obs, low, high)
+        return scale_action(m @ obs, low, high)
 
     def init(key, hparams):
         return ARSState(jnp.zeros((act_dim, obs_dim)), RunningStats.create(obs_dim), key,

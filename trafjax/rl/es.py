@@ -22,12 +22,12 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from trafjax.rl import networks as nets
+from trafjax.rl.actions import box_bounds, scale_action
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.trainer import AlgorithmConfig, Trainer, check_config_type, hyperparameters
 from trafjax.validation import NON_NEGATIVE, POSITIVE, POSITIVE_INT, checked
@@ -206,7 +206,7 @@ def antithetic_gradient(f_plus, f_minus, noise, sigma):
 def make_train(config: ESConfig, env, env_params) -> Trainer:
     check_config_type(config, ESConfig)
     space = env.action_space(env_params)
-    low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+    low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
     net = nets.MLP(config.hidden, act_dim, config.activation, out_scale=OUT_INIT_SCALE)
     _, unravel = ravel_pytree(net.init(jax.random.PRNGKey(0), jnp.zeros((obs_dim,))))
@@ -215,7 +215,7 @@ def make_train(config: ESConfig, env, env_params) -> Trainer:
     def apply(theta, obs_stats: RunningStats, obs):
         """Action (act_dim,) in env units of the flat parameters theta at observation obs."""
         obs = obs_stats.normalize(obs) if config.normalize_obs else obs
-        return nets.scale_action(jnp.tanh(net.apply(unravel(theta), obs)), low, high)
+        return scale_action(jnp.tanh(net.apply(unravel(theta), obs)), low, high)
 
     def optimizer(hp):
         return optax.chain(optax.add_decayed_weights(hp["l2_coef"]), optax.adam(hp["lr"]))

@@ -1,7 +1,7 @@
 """Networks of the flat learners (flax.linen): MLPs, policies, value and Q functions.
 
 Shapes: observations (..., obs_dim), actions (..., act_dim). Continuous actions live in the env's
-Box [low, high]; policies work in [-1, 1] and ``scale_action`` maps to the box.
+Box [low, high]; policies work in [-1, 1] and ``actions.scale_action`` maps to the box.
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from trafjax.rl.actions import scale_action
 
 Activation = Literal["tanh", "relu", "elu"]
 """The hidden-layer nonlinearities a config may name: the keys of ``ACTIVATIONS``."""
@@ -146,9 +148,3 @@ def mean_action_policy(policy_net, policy_params, normalize, low, high):
         return scale_action(mean, low, high)
 
     return act
-
-
-def scale_action(action, low, high):
-    """Map [-1, 1] to [low, high] (clipping first)."""
-    action = jnp.clip(action, -1.0, 1.0)
-    return low + 0.5 * (action + 1.0) * (high - low)

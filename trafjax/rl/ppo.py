@@ -12,13 +12,13 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
 from trafjax.rl import networks as nets
+from trafjax.rl.actions import box_bounds, scale_action
 from trafjax.rl.normalize import RunningStats
-from trafjax.rl.rollout import collect, mean_episode_return, training_env
+from trafjax.rl.rollout import collect, gae, mean_episode_return, training_env
 from trafjax.rl.trainer import RolloutBudget, Trainer, check_config_type, hyperparameters
 from trafjax.validation import (
     FINITE,
@@ -75,29 +75,11 @@ class PPOState:
     hparams: dict
 
 
-def gae(rewards, values, next_values, terminated, dones, gamma, lam):
-    """Generalised advantage estimates by a reverse ``lax.scan`` over time (axis 0).
-
-    delta_t = r_t + gamma (1 - terminated_t) V(s'_t) - V(s_t);
-    A_t = delta_t + gamma lam (1 - done_t) A_{t+1}, done = terminated or truncated, so truncated
-    episodes bootstrap from V of their last observation. Returns (advantages, value targets).
-    """
-    deltas = rewards + gamma * (1.0 - terminated) * next_values - values
-
-    def back(carry, x):
-        delta, done = x
-        adv = delta + gamma * lam * (1.0 - done) * carry
-        return adv, adv
-
-    _, adv = jax.lax.scan(back, jnp.zeros_like(deltas[0]), (deltas, dones), reverse=True)
-    return adv, adv + values
-
-
 def make_train(config: PPOConfig, env, env_params) -> Trainer:
     check_config_type(config, PPOConfig)
     venv = training_env(env, config.num_envs)
     space = env.action_space(env_params)
-    low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+    low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
     policy_net = nets.GaussianPolicy(config.policy_hidden, act_dim, config.activation,
                                      config.init_log_std)
@@ -125,7 +107,7 @@ def make_train(config: PPOConfig, env, env_params) -> Trainer:
         def act(k, obs):
             mean, log_std = policy_net.apply(state.policy, norm(state.obs_stats, obs))
             raw = nets.sample_gaussian(k, mean, log_std)
-            return nets.scale_action(raw, low, high), {"raw": raw, "log_prob":
+            return scale_action(raw, low, high), {"raw": raw, "log_prob":
                                                        nets.gaussian_log_prob(mean, log_std, raw)}
 
         env_state, obs, key, tr = collect(venv, env_params, state.env_state, state.obs,

@@ -3,7 +3,7 @@
 ``training_env(env, num_envs)`` is the env stack every learner steps:
 ``EpisodeStats(AutoReset(Vmap(env, num_envs)))``. ``collect`` runs ``num_steps`` steps of it under
 ``lax.scan`` with a policy ``act(key, obs) -> (action, extras)`` and returns the transitions with
-a leading (num_steps, num_envs) shape.
+a leading (num_steps, num_envs) shape; ``gae`` turns them into advantages and value targets.
 """
 
 from __future__ import annotations
@@ -62,3 +62,21 @@ def mean_episode_return(transitions: Transition):
     done = transitions.episode_done
     total = jnp.sum(jnp.where(done, transitions.episode_return, 0.0))
     return jnp.where(jnp.any(done), total / jnp.maximum(jnp.sum(done), 1), jnp.nan)
+
+
+def gae(rewards, values, next_values, terminated, dones, gamma, lam):
+    """Generalised advantage estimates by a reverse ``lax.scan`` over time (axis 0).
+
+    delta_t = r_t + gamma (1 - terminated_t) V(s'_t) - V(s_t);
+    A_t = delta_t + gamma lam (1 - done_t) A_{t+1}, done = terminated or truncated, so truncated
+    episodes bootstrap from V of their last observation. Returns (advantages, value targets).
+    """
+    deltas = rewards + gamma * (1.0 - terminated) * next_values - values
+
+    def back(carry, x):
+        delta, done = x
+        adv = delta + gamma * lam * (1.0 - done) * carry
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(deltas[0]), (deltas, dones), reverse=True)
+    return adv, adv + values

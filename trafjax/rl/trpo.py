@@ -11,7 +11,7 @@ step sqrt(2 max_kl / x^T F x) x, shrunk by ``backtrack_coeff`` until the mean KL
 
 Returns-to-go bootstrap from the baseline (the one fitted on the previous batch, as rllab predicts
 before it fits) wherever a collected segment stops: at the end of the batch, and at time-limit
-truncations (the time limit is treated as a cut of an unbounded task, as ``ppo.gae`` does; rllab
+truncations (the time limit is treated as a cut of an unbounded task, as ``rollout.gae`` does; rllab
 instead ends paths there with no bootstrap). Terminations (collisions) do not bootstrap. The
 linear baseline's time features are fitted on the in-episode times of the batch, so let a batch
 hold whole episodes (``num_steps`` a multiple of the horizon, the default for ring-v0): with
@@ -29,15 +29,14 @@ from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from trafjax.rl import networks as nets
+from trafjax.rl.actions import box_bounds, scale_action
 from trafjax.rl.baseline import linear_baseline, value_baseline
 from trafjax.rl.normalize import RunningStats
-from trafjax.rl.ppo import gae
-from trafjax.rl.rollout import collect, mean_episode_return, training_env
+from trafjax.rl.rollout import collect, gae, mean_episode_return, training_env
 from trafjax.rl.trainer import RolloutBudget, Trainer, check_config_type, hyperparameters
 from trafjax.validation import (
     FINITE,
@@ -233,7 +232,7 @@ def make_train(config: TRPOConfig, env, env_params) -> Trainer:
     check_config_type(config, TRPOConfig)
     venv = training_env(env, config.num_envs)
     space = env.action_space(env_params)
-    low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+    low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
     policy_net = nets.GaussianPolicy(config.policy_hidden, act_dim, config.activation)
     if config.baseline == "linear":
@@ -274,7 +273,7 @@ def make_train(config: TRPOConfig, env, env_params) -> Trainer:
         def act(k, obs):
             mean, log_std = policy_net.apply(state.policy, norm(state.obs_stats, obs))
             raw = nets.sample_gaussian(k, mean, log_std)
-            return nets.scale_action(raw, low, high), {"raw": raw}
+            return scale_action(raw, low, high), {"raw": raw}
 
         env_state, obs, key, tr = collect(venv, env_params, state.env_state, state.obs,
                                           state.key, act, config.num_steps)
