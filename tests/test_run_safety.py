@@ -18,7 +18,7 @@ import jax
 import numpy as np
 import pytest
 
-from trafjax import experiments, runner, train
+from trafjax import experiments, guards, runner, train
 from trafjax.checkpoint import Checkpointer, CheckpointError, saved_steps
 
 RING = """
@@ -297,11 +297,11 @@ def test_metrics_may_be_nan_only_where_they_are_undefined():
     first finite value; inf never."""
     nan, inf = float("nan"), float("inf")
     ok = {"mean_return": np.array([[nan, 1.0, nan]]), "critic_loss": np.array([[nan, nan, 2.0]])}
-    found, started = runner.first_bad_metric(ok, {})
+    found, started = guards.first_bad_metric(ok, {})
     assert found is None and started["critic_loss"].tolist() == [True]
-    found, _ = runner.first_bad_metric({"critic_loss": np.array([[nan]])}, started)
+    found, _ = guards.first_bad_metric({"critic_loss": np.array([[nan]])}, started)
     assert found == (0, 0, "critic_loss", pytest.approx(nan, nan_ok=True))
-    found, _ = runner.first_bad_metric({"mean_return": np.array([[1.0], [-inf]])}, {})
+    found, _ = guards.first_bad_metric({"mean_return": np.array([[1.0], [-inf]])}, {})
     assert found[:3] == (0, 1, "mean_return")
 
 
@@ -310,11 +310,11 @@ def test_metrics_may_be_nan_only_where_they_are_undefined():
 
 def test_stop_requests_record_the_first_signal_and_abort_on_the_second(tmp_path):
     previous = signal.getsignal(signal.SIGINT)
-    with runner.stop_requests(tmp_path) as request:
+    with guards.stop_requests(tmp_path) as request:
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(0.05)
         assert request["signum"] == signal.SIGTERM
-        with pytest.raises(runner.Interrupted, match="aborted at once") as info:
+        with pytest.raises(guards.Interrupted, match="aborted at once") as info:
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.05)
         assert info.value.signum == signal.SIGINT

@@ -16,14 +16,11 @@ checkpointed). SIGINT / SIGTERM stop the run at the next chunk boundary with a c
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import json
 import math
-import signal
 import sys
-import threading
 import time
 import warnings
 from pathlib import Path
@@ -33,44 +30,25 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from trafjax.checkpoint import (
-    Checkpointer,
-    CheckpointError,
-    RunFolderError,
-    check_fresh_folder,
-    clear_run_files,
-    damage,
-    logged_progress,
-    one_line,
-    open_checkpoints,
-    saved_steps,
-    write_rows,
-)
+from trafjax.checkpoint import Checkpointer, CheckpointError, damage, open_checkpoints, saved_steps
 from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
 from trafjax.experiments import Experiment, algorithm_module, from_dict
 from trafjax.fileio import atomic_path, write_text_atomic
+from trafjax.guards import Interrupted, NonFiniteError, non_finite, stop_requests
 from trafjax.rl.trainer import Trainer, policy_episode
+from trafjax.runfolder import (
+    RunFolderError,
+    check_fresh_folder,
+    clear_run_files,
+    logged_progress,
+    one_line,
+    write_rows,
+)
 from trafjax.validation import ValidationError
 
 TARGET_CHUNKS = 25  # about this many progress / log / checkpoint points per run
 SEED_LIMIT = 2**31  # seeds are 0 <= seed < SEED_LIMIT (larger ones would wrap in a PRNG key)
-EPISODE_STATISTICS = ("mean_return", "policy_return", "eval_return")
-"""Metrics that are NaN in an iteration where no episode ended (never infinite)."""
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-class NonFiniteError(RuntimeError):
-    """Training produced a non-finite metric or state: printed as one line, exit status 1."""
-
-
-class Interrupted(KeyboardInterrupt):
-    """Training stopped by SIGINT or SIGTERM (``signum``); the message says where and how to
-    resume."""
-
-    def __init__(self, signum: int, message: str):
-        super().__init__(message)
-        self.signum = signum
 
 
 @dataclasses.dataclass
@@ -111,6 +89,7 @@ def build(experiment: Experiment, seed: int = 0) -> Run:
             env_params = env_params.replace(**experiment.env_params)
         except (TypeError, ValueError) as err:
             raise ValueError(f"bad env_params {experiment.env_params}: {err}") from None
+        env.check_params(env_params)
     trainer = algorithm_module(experiment.algorithm).make_train(experiment.config, env, env_params)
     return Run(experiment, env, env_params, trainer, seed)
 
@@ -234,86 +213,6 @@ def drop_damaged_after(ckpt: Checkpointer, step: int) -> None:
         print(f"note: checkpoint {newer} is damaged ({damage(ckpt.path / str(newer))}); "
               f"removed it, resuming from checkpoint {step}", file=sys.stderr)
         ckpt.remove(newer)
-
-
-@jax.jit
-def finite_per_seed(states) -> jnp.ndarray:
-    """(seeds,) bool: every floating-point leaf of a seed's training state is finite (one fused
-    reduction over the leaves)."""
-    leaves = jax.tree.leaves(states)
-    flags = [jnp.ones(leaves[0].shape[0], bool)] + [
-        jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1) for x in leaves
-        if jnp.issubdtype(x.dtype, jnp.floating)]
-    return jnp.all(jnp.stack(flags), axis=0)
-
-
-def first_bad_metric(metrics: dict, started: dict):
-    """-> ((iteration in chunk, seed, name, value) of the first metric that must be finite and
-    is not, or None; the updated ``started``).
-
-    Episode statistics (``EPISODE_STATISTICS``) may be NaN in any iteration; the others (TD3's
-    and the hierarchy's update losses are NaN before the first update) until their first finite
-    value for that seed (``started``: name -> (seeds,) bool, carried from chunk to chunk).
-    Infinities are never allowed."""
-    found, started = [], dict(started)
-    for name, value in metrics.items():
-        v = np.asarray(value, np.float64)
-        finite = np.isfinite(v)
-        if name in EPISODE_STATISTICS:
-            bad = np.isinf(v)
-        else:
-            before = started.get(name, np.zeros(v.shape[0], bool))
-            bad = ~finite & (np.isinf(v) | before[:, None] | np.logical_or.accumulate(finite, 1))
-            started[name] = before | finite.any(axis=1)
-        if bad.any():
-            i, s = np.argwhere(bad.T)[0]
-            found.append((int(i), int(s), name, float(v[s, i])))
-    return min(found, default=None), started
-
-
-def non_finite(metrics: dict, evals, states, started: dict, first_iteration: int):
-    """-> (what is non-finite after a chunk, as one line, or None; the updated ``started``):
-    a metric, the periodic evaluation, or the training states' parameters."""
-    found, started = first_bad_metric(metrics, started)
-    if found is not None:
-        i, s, name, value = found
-        return (f"training diverged at iteration {first_iteration + i + 1} (seed {s}): "
-                f"{name} = {value:g}"), started
-    last = first_iteration + next(iter(metrics.values())).shape[1]
-    if evals is not None and not np.isfinite(evals).all():
-        s = int(np.argmin(np.isfinite(evals)))
-        return (f"training diverged at iteration {last} (seed {s}): eval_return = "
-                f"{float(evals[s]):g}"), started
-    finite = np.asarray(finite_per_seed(states))
-    if not finite.all():
-        return (f"training diverged by iteration {last} (seed {int(np.argmin(finite))}): "
-                "parameters are not finite"), started
-    return None, started
-
-
-@contextlib.contextmanager
-def stop_requests(run_dir: Path):
-    """Inside the block the first SIGINT / SIGTERM only records its number in the yielded dict's
-    ``"signum"`` (the loop stops at the next chunk boundary, with a checkpoint) and a second
-    raises ``Interrupted`` at once; the previous handlers are restored after. Signals reach the
-    main thread only: elsewhere nothing is installed."""
-    request = {"signum": None}
-
-    def handle(signum, frame):
-        if request["signum"] is not None:
-            raise Interrupted(signum, "aborted at once; resume from the last checkpoint with: "
-                              f"python -m trafjax.train --resume {run_dir}")
-        request["signum"] = signum
-
-    if threading.current_thread() is not threading.main_thread():
-        yield request
-        return
-    previous = {s: signal.signal(s, handle) for s in STOP_SIGNALS}
-    try:
-        yield request
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, signal.SIG_DFL if handler is None else handler)
 
 
 def latest_return(metrics: dict, last: float) -> float:

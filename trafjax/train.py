@@ -27,8 +27,10 @@ import time
 from pathlib import Path
 
 from trafjax import experiments, runner
-from trafjax.checkpoint import LEARNING_CURVE, TIMESPACE, CheckpointError, RunFolderError
+from trafjax.checkpoint import CheckpointError
 from trafjax.fileio import atomic_path, write_text_atomic
+from trafjax.guards import NonFiniteError
+from trafjax.runfolder import LEARNING_CURVE, TIMESPACE, RunFolderError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -121,7 +123,7 @@ def main(argv=None) -> int:
     quiet_libraries()
     try:
         return train_cli(args)
-    except KeyboardInterrupt as err:  # runner.Interrupted, or a Ctrl-C outside training
+    except KeyboardInterrupt as err:  # guards.Interrupted, or a Ctrl-C outside training
         print(str(err) or "interrupted", file=sys.stderr)
         return 128 + getattr(err, "signum", signal.SIGINT)
 
@@ -141,7 +143,7 @@ def train_cli(args) -> int:
                                    progress=not args.no_progress)
     except (RunFolderError, CheckpointError) as err:
         return error(err, 2)
-    except (runner.NonFiniteError, OSError) as err:
+    except (NonFiniteError, OSError) as err:
         return error(err, 1)
     plot_results(run, states, out)
     result = {"run_dir": str(out), **runner.summary(out)}

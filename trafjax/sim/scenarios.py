@@ -111,7 +111,7 @@ class Scenario:
             lane=jnp.zeros(n, jnp.int32),
             active=present,
             kind=kind,
-            length=jnp.full(n, VEHICLE_LENGTH),
+            length=jnp.full(n, VEHICLE_LENGTH, jnp.float32),
             driver=jax.tree.map(lambda p: jnp.full(n, p, jnp.float32), params.human),
             leader=jnp.zeros(n, jnp.int32),
             gap=jnp.zeros(n),

@@ -1,0 +1,101 @@
+"""A run folder's files besides its checkpoints: the rules that keep a new run from mixing with,
+or destroying, what a folder holds, and ``metrics.csv``.
+
+A fresh run goes only into a missing or empty folder (``check_fresh_folder``); ``--overwrite``
+removes a run's own files (``RUN_FILES``, ``checkpoints/``) and nothing else. ``metrics.csv``
+grows by appended blocks of rows and is never rewritten. Checkpoints are ``trafjax.checkpoint``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+LEARNING_CURVE, TIMESPACE = "learning_curve.png", "timespace.png"
+RUN_FILES = ("config.json", "metrics.csv", "summary.json", LEARNING_CURVE, TIMESPACE)
+"""The files a run writes into its folder besides ``checkpoints/``: what ``--overwrite`` removes."""
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used as asked (occupied, damaged, nothing to resume): printed
+    as one line, exit status 2."""
+
+
+def one_line(err: BaseException, limit: int = 200) -> str:
+    """The first line of an exception's message, at most ``limit`` characters."""
+    text = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def recorded_name(run_dir: Path) -> str | None:
+    """The experiment name in a folder's ``config.json``, if it has a readable one."""
+    try:
+        return str(json.loads((run_dir / "config.json").read_text())["experiment"]["name"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def check_fresh_folder(run_dir: Path, experiment_name: str, overwrite: bool) -> None:
+    """Refuse (``RunFolderError``) a fresh run in ``run_dir`` where it would mix with or destroy
+    what is there: a file in the way, or a non-empty folder unless ``overwrite``."""
+    existing = next((p for p in (run_dir, *run_dir.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise RunFolderError(f"{existing} is a file, not a folder; choose another --out")
+    if overwrite or not run_dir.is_dir() or not any(run_dir.iterdir()):
+        return
+    name = recorded_name(run_dir)
+    if name == experiment_name:
+        raise RunFolderError(f"{run_dir} already holds a run of {name}; continue it with "
+                             f"--resume {run_dir}, or start it afresh with --overwrite")
+    held = f"a run of {name}" if name else "other files"
+    raise RunFolderError(f"{run_dir} is not empty (it holds {held}); choose another --out, or "
+                         "give --overwrite to remove a run's own files there and start afresh")
+
+
+def clear_run_files(run_dir: Path) -> None:
+    """Remove a run's own files (``RUN_FILES`` and ``checkpoints/``); other files stay."""
+    for name in RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    if (run_dir / "checkpoints").is_dir():
+        shutil.rmtree(run_dir / "checkpoints")
+
+
+def write_rows(path: Path, rows: list[dict]) -> None:
+    """Append ``rows`` to the CSV file ``path`` in one write (with a header if it is new)."""
+    block = io.StringIO()
+    writer = csv.DictWriter(block, fieldnames=list(rows[0]))
+    if not path.exists():
+        writer.writeheader()
+    writer.writerows(rows)
+    with path.open("a", newline="") as f:
+        f.write(block.getvalue())
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The rows of a CSV file (none if it does not exist)."""
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def logged_progress(path: Path, upto: int, seeds: int) -> tuple[int, dict]:
+    """For a resume: (the last iteration in ``metrics.csv``, name -> (seeds,) bool: the metric
+    was finite for that seed in a row up to iteration ``upto``, ``guards.first_bad_metric``'s
+    ``started``)."""
+    try:
+        rows = read_rows(path)
+        started = {}
+        for r in (r for r in rows if int(r["iteration"]) <= upto):
+            for name, text in r.items():
+                if name not in ("iteration", "seed", "wall_s") and math.isfinite(float(text)):
+                    started.setdefault(name, np.zeros(seeds, bool))[int(r["seed"])] = True
+        return max((int(r["iteration"]) for r in rows), default=0), started
+    except (ValueError, KeyError, TypeError, IndexError) as err:
+        raise RunFolderError(f"{path} is damaged ({one_line(err)})") from None
