@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from trafjax import compile_cache
 from trafjax.envs import make, registered
 from trafjax.envs.ring import RingEnv, RingParams
 from trafjax.rl.trainer import policy_episode
@@ -198,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    compile_cache.enable()
     if args.env != "ring-v0":
         parser.error(f"--env {args.env!r}: only ring-v0 is evaluated by length")
     if args.seeds < 1:

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from trafjax import compile_cache
 from trafjax.fileio import atomic_path, write_text_atomic
 from trafjax.sim import energy, metrics, models, plot, scenarios
 from trafjax.sim.state import AV
@@ -159,6 +160,7 @@ def write_outputs(out: Path, frames, params, scenario_name: str, result: dict) -
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    compile_cache.enable()
     try:
         check_arguments(args)
         scenario, params = build_scenario(args)

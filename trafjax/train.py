@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-from trafjax import experiments, runner
+from trafjax import compile_cache, experiments, runner
 from trafjax.checkpoint import CheckpointError
 from trafjax.fileio import atomic_path, write_text_atomic
 from trafjax.guards import NonFiniteError
@@ -36,7 +36,7 @@ from trafjax.runfolder import LEARNING_CURVE, TIMESPACE, RunFolderError
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m trafjax.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--exp", help="experiment name (experiments/NAME.toml) or a .toml path")
+    p.add_argument("--exp", help="experiment name (see --list) or a .toml path")
     p.add_argument("--seeds", type=int, default=None, help="number of seeds (vmapped)")
     p.add_argument("--seed", type=int, default=None,
                    help="base random seed, 0 <= S < 2**31 (default 0)")
@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fallback", action="store_true",
                    help="with --resume: restore the newest intact checkpoint if the last one "
                         "is damaged")
+    p.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                   help="persistent compilation cache folder, or off (default: "
+                        f"${compile_cache.ENV_VAR}, else ~/.cache/trafjax/jax)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the final summary as JSON")
     p.add_argument("--list", action="store_true", help="list the experiments and exit")
@@ -121,6 +124,7 @@ def main(argv=None) -> int:
     if args.resume is None and not args.exp:
         parser.error("give --exp NAME (see --list) or --resume DIR")
     quiet_libraries()
+    compile_cache.enable(args.compile_cache)
     try:
         return train_cli(args)
     except KeyboardInterrupt as err:  # guards.Interrupted, or a Ctrl-C outside training
