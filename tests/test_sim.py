@@ -1,19 +1,18 @@
 """Simulator invariants under ``jit`` on scenarios built with ``trafjax.sim.scenarios``."""
 
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from trafjax import data
 from trafjax.sim import metrics, models, scenarios
 from trafjax.sim.network import virtual_leader
 from trafjax.sim.state import AV
 from trafjax.sim.step import rollout, update_leaders
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-I24_DRIVE = SHARED / "data" / "i24" / "train" / "2021-03-08-22-35-14_0_4597"
+I24_DRIVE = data.i24_drive("2021-03-08-22-35-14_0_4597")
 
 RING_L, RING_N = 260.0, 22
 RING_GAP = RING_L / RING_N - scenarios.VEHICLE_LENGTH  # 6.8181818 m
@@ -242,7 +241,6 @@ def test_gradient_wrt_idm_time_headway():
 # --------------------------------------------------------------------------- platoon
 
 
-@pytest.mark.skipif(not I24_DRIVE.is_dir(), reason=f"no I-24 data at {I24_DRIVE}")
 @pytest.mark.parametrize("controller", ["human", "follower_stopper", "pi_saturation"])
 def test_platoon_follows_i24_leader(controller):
     trajectory = scenarios.load_i24_trajectory(I24_DRIVE)

@@ -291,3 +291,15 @@ def test_a_nan_ant_action_never_reaches_the_physics():
     obs_zero, s_zero, *_ = step(jax.random.PRNGKey(1), state, jnp.zeros(8), params)
     assert np.all(np.isfinite(obs_nan))
     np.testing.assert_array_equal(obs_nan, obs_zero)
+
+
+def test_every_shipped_i24_drive_loads():
+    from trafjax import data
+
+    drives = data.i24_drives()
+    assert len(drives) == 8
+    for name in drives:
+        trajectory = scenarios.load_i24_trajectory(data.i24_drive(name))
+        assert trajectory["time"].shape[0] > 1000 and trajectory["position"][-1] > 10_000.0
+    with pytest.raises(FileNotFoundError, match="drives: 2021"):
+        data.i24_drive("no-such-drive")
