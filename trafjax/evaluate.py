@@ -1,6 +1,14 @@
-"""Evaluate an AV controller on ``ring-v0`` across ring lengths (thesis Fig. 3.6).
+"""Evaluate an AV controller on ``ring-v0`` across ring lengths (thesis Fig. 3.6), or the trained
+policies of a run folder against the human baseline.
 
     python -m trafjax.evaluate --env ring-v0 --controller follower_stopper --lengths 220:270:10
+    python -m trafjax.evaluate --run runs/cher_ring --json [--lengths 220,260] [--seeds 3]
+
+``--run DIR`` works on every run folder of a traffic env, flat or hierarchical: for each training
+seed, ``--seeds`` episodes of its deterministic policy and the same episodes (same keys, same
+params) with the AVs driving as humans; one JSON object per training seed with ``seed``,
+``mean_speed`` (all vehicles, m/s, over the control steps), ``human_mean_speed`` and
+``speed_gain``, and on ring tasks with ``--lengths`` the same per ring length.
 
 For every length L and seed it runs one episode (the warm-up with the AV driving as a human, then
 the horizon with the controller) and reports, averaged over seeds: the mean speed of all vehicles
@@ -179,20 +187,119 @@ def evaluate_run(run_dir, lengths, episodes: int, key):
     return rows, f"{run.experiment.algorithm} ({run.experiment.name})"
 
 
+def speed_record(step):
+    """What ``policy_episode`` keeps of a step for the speed comparison: the mean speed of all
+    vehicles (m/s) and whether the episode was still running."""
+    return step.info["mean_speed"], step.alive
+
+
+def episode_mean_speed(env, params, policy, key):
+    """Mean over the control steps of one episode of the mean speed of all vehicles (m/s)."""
+    (speeds, alive), _ = policy_episode(env, params, policy, key, speed_record)
+    return jnp.sum(jnp.where(alive, speeds, 0.0)) / jnp.maximum(jnp.sum(alive), 1)
+
+
+def human_twin(env):
+    """The same env with the AVs driving as humans after the warm-up: with the same params and
+    keys its episodes are the trained policy's episodes without the policy."""
+    if "av_controller" not in {f.name for f in dataclasses.fields(env)}:
+        raise ValidationError(f"{env.name} has no human baseline (no av_controller option)")
+    return dataclasses.replace(env, av_controller="human")
+
+
+def ring_at(params, length: int):
+    """Ring-task params with every episode on a ring of ``length`` m."""
+    return params.replace(length_min=length, length_max=length)
+
+
+def is_ring_task(params) -> bool:
+    return {"length_min", "length_max"} <= {f.name for f in dataclasses.fields(params)}
+
+
+def compare_with_humans(run, states, params, episodes: int, key):
+    """(seeds, episodes) mean speeds (m/s) of each training seed's policy and of the same
+    episodes (same keys, same params) with the AVs driving as humans."""
+    env, human = run.env, human_twin(run.env)
+    zero = jnp.zeros(env.action_space(params).shape)
+    keys = jax.random.split(key, episodes)
+
+    def per_seed(state):
+        policy = run.trainer.policy(state)
+        trained = jax.vmap(lambda k: episode_mean_speed(env, params, policy, k))(keys)
+        baseline = jax.vmap(lambda k: episode_mean_speed(human, params, lambda o: zero, k))(keys)
+        return trained, baseline
+
+    return jax.jit(jax.vmap(per_seed))(states)
+
+
+def evaluate_run_per_seed(run_dir, lengths, episodes: int, key) -> list[dict]:
+    """One dict per training seed of a run folder (any traffic env, flat or hierarchical):
+    ``seed``, ``mean_speed`` (all vehicles, m/s, mean over ``episodes`` episodes and their
+    control steps), ``human_mean_speed`` (the same episodes with the AVs driving as humans) and
+    ``speed_gain`` (their ratio less 1); with ``lengths`` (ring tasks only) the same per ring
+    length under ``lengths`` and the means over lengths at the top."""
+    from trafjax import runner
+
+    run = runner.load_run(run_dir)
+    if lengths is not None and not is_ring_task(run.env_params):
+        raise ValidationError(f"--lengths: {run.experiment.env} is not a ring task")
+    states = runner.restore_final_states(run, run_dir)
+    settings = [None] if lengths is None else lengths
+    per = []
+    for length in settings:
+        params = run.env_params if length is None else ring_at(run.env_params, length)
+        run.env.check_params(params)
+        trained, human = compare_with_humans(run, states, params, episodes, key)
+        per.append((length, np.asarray(trained).mean(1), np.asarray(human).mean(1)))
+    rows = []
+    for s in range(run.num_seeds):
+        mean = float(np.mean([t[s] for _, t, _ in per]))
+        human = float(np.mean([h[s] for _, _, h in per]))
+        row = {"seed": s, "env": run.experiment.env, "experiment": run.experiment.name,
+               "episodes": episodes, "mean_speed": mean, "human_mean_speed": human,
+               "speed_gain": mean / human - 1.0}
+        if lengths is not None:
+            row["lengths"] = [{"length": int(length), "mean_speed": float(t[s]),
+                               "human_mean_speed": float(h[s])} for length, t, h in per]
+        rows.append(row)
+    return rows
+
+
+def print_per_seed(rows: list[dict]) -> None:
+    """The per-seed comparison as a text table."""
+    print(f"{rows[0]['experiment']} on {rows[0]['env']}: mean speed of all vehicles (m/s) over "
+          f"{rows[0]['episodes']} episodes per seed, trained AVs against the same episodes "
+          "with the AVs driving as humans")
+    print(f"{'seed':>4} {'L (m)':>6} {'trained':>8} {'human':>8} {'gain':>7}")
+    for r in rows:
+        for part in r.get("lengths", []):
+            gain = part["mean_speed"] / part["human_mean_speed"] - 1.0
+            print(f"{r['seed']:>4} {part['length']:>6} {part['mean_speed']:>8.3f} "
+                  f"{part['human_mean_speed']:>8.3f} {gain:>+7.1%}")
+        print(f"{r['seed']:>4} {'all':>6} {r['mean_speed']:>8.3f} {r['human_mean_speed']:>8.3f} "
+              f"{r['speed_gain']:>+7.1%}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m trafjax.evaluate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="ring-v0", help=f"one of: {', '.join(registered())}")
     p.add_argument("--controller", choices=CONTROLLERS, default="human")
     p.add_argument("--run", type=Path, default=None,
-                   help="a training run folder: its trained policies drive the AV")
-    p.add_argument("--lengths", default="220:270:10", help="START:STOP:STEP (inclusive), m")
-    p.add_argument("--seeds", type=int, default=3)
+                   help="a training run folder (any traffic env): each training seed's policy "
+                        "against the same episodes with the AVs driving as humans")
+    p.add_argument("--lengths", default=None,
+                   help="START:STOP:STEP (inclusive) or a comma list, m (controllers: default "
+                        "220:270:10; --run: ring tasks only, default the task's own draw)")
+    p.add_argument("--seeds", type=int, default=3,
+                   help="episodes per length (controllers) or per training seed (--run)")
     p.add_argument("--seed", type=int, default=0, help="base random seed")
     p.add_argument("--calibration-length", type=float, default=260.0,
                    help="ring length (m) whose uniform-flow speed is FollowerStopper's U")
     p.add_argument("--fs-variant", choices=sorted(FS_VARIANTS), default="plain")
-    p.add_argument("--json", action="store_true", help="print a JSON list, one object per length")
+    p.add_argument("--json", action="store_true",
+                   help="print a JSON list: one object per length (controllers) or per "
+                        "training seed (--run)")
     return p
 
 
@@ -200,24 +307,31 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     compile_cache.enable()
-    if args.env != "ring-v0":
+    if args.env != "ring-v0" and args.run is None:
         parser.error(f"--env {args.env!r}: only ring-v0 is evaluated by length")
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
     if not 0 <= args.seed < 2**31:
         parser.error(f"--seed {args.seed}: must be in [0, 2^31)")
     try:
-        lengths = parse_lengths(args.lengths)
         key = jax.random.PRNGKey(args.seed)
         if args.run is not None:
-            rows, label = evaluate_run(args.run, lengths, args.seeds, key)
+            lengths = None if args.lengths is None else parse_lengths(args.lengths)
+            rows = evaluate_run_per_seed(args.run, lengths, args.seeds, key)
         else:
+            lengths = parse_lengths(args.lengths or "220:270:10")
             env, params = controller_env(args.env, args.controller, args.fs_variant,
                                          args.calibration_length)
             rows = evaluate_lengths(env, params, lengths, args.seeds, key)
-            label = args.controller
     except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))
+    if args.run is not None and args.json:
+        print(json.dumps(rows))
+    elif args.run is not None:
+        print_per_seed(rows)
+    if args.run is not None:
+        return 0
+    label = args.controller
     for row in rows:
         row["controller"] = label
     if args.json:

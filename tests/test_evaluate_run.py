@@ -1,0 +1,89 @@
+"""``python -m trafjax.evaluate --run DIR``: every traffic run folder, flat or hierarchical, one
+JSON object per training seed against the same episodes with the AVs driving as humans."""
+
+import json
+
+import numpy as np
+import pytest
+
+from trafjax import evaluate, train
+
+PPO_RING = """
+algorithm = "ppo"
+env = "ring-v0"
+seeds = 2
+[env_options]
+warmup_steps = 10
+horizon = 40
+[config]
+total_steps = 640
+num_envs = 2
+num_steps = 20
+num_epochs = 1
+num_minibatches = 2
+policy_hidden = [8]
+value_hidden = [8]
+"""
+
+CHER_RING = """
+algorithm = "hierarchy"
+env = "ring-hrl-v0"
+seeds = 2
+[env_options]
+warmup_steps = 20
+horizon = 60
+[config]
+variant = "cher"
+total_steps = 240
+steps_per_iter = 40
+random_steps = 80
+batch_size = 8
+buffer_size = 400
+actor_hidden = [8]
+critic_hidden = [8]
+"""
+
+
+def trained(tmp_path, text: str, name: str):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    out = tmp_path / name
+    assert train.main(["--exp", str(path), "--out", str(out), "--no-progress",
+                       "--compile-cache", "off"]) == 0
+    return out
+
+
+def per_seed(capsys, argv):
+    capsys.readouterr()
+    assert evaluate.main(argv) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.mark.parametrize("text, name", [(PPO_RING, "ppo_ring"), (CHER_RING, "cher_ring")])
+def test_one_object_per_seed_against_the_same_human_episodes(tmp_path, capsys, text, name):
+    run = trained(tmp_path, text, name)
+    rows = per_seed(capsys, ["--run", str(run), "--json", "--seeds", "2"])
+    assert [r["seed"] for r in rows] == [0, 1]
+    for r in rows:
+        assert {"seed", "mean_speed", "human_mean_speed", "speed_gain"} <= set(r)
+        assert np.isfinite(r["mean_speed"]) and r["human_mean_speed"] > 0.0
+        assert r["speed_gain"] == pytest.approx(r["mean_speed"] / r["human_mean_speed"] - 1.0)
+    # the baseline does not depend on the policy: the same episodes for every training seed
+    assert rows[0]["human_mean_speed"] == rows[1]["human_mean_speed"]
+    by_length = per_seed(capsys, ["--run", str(run), "--json", "--seeds", "2",
+                                  "--lengths", "230,260"])
+    for r in by_length:
+        assert [part["length"] for part in r["lengths"]] == [230, 260]
+        assert r["mean_speed"] == pytest.approx(np.mean([p["mean_speed"] for p in r["lengths"]]))
+        # a longer ring is less dense: the humans drive faster on it
+        assert r["lengths"][1]["human_mean_speed"] > r["lengths"][0]["human_mean_speed"]
+
+
+def test_lengths_are_refused_off_the_ring_and_bad_runs_are_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as err:
+        evaluate.main(["--run", str(tmp_path / "nothing"), "--json"])
+    assert err.value.code == 2 and "not a run folder" in capsys.readouterr().err
+    run = trained(tmp_path, PPO_RING, "ppo_ring")
+    with pytest.raises(SystemExit):
+        evaluate.main(["--run", str(run), "--lengths", "50"])
+    assert "22 vehicles" in capsys.readouterr().err
