@@ -17,8 +17,8 @@ from trafjax.hrl.hierarchy import (
     period_observations,
     sample_steps,
     take_step,
-    unscale,
 )
+from trafjax.rl.actions import unscale_action as unscale
 from trafjax.rl.trainer import with_memory
 
 

@@ -75,14 +75,18 @@ from flax import struct
 
 from trafjax.hrl import cher, goals
 from trafjax.rl import networks as nets
-from trafjax.rl import replay, td3
+from trafjax.rl import replay
+from trafjax.rl.actions import box_bounds, scale_action, unscale_action
 from trafjax.rl.normalize import RunningStats
+from trafjax.rl.optim import adam, stored_adam
 from trafjax.rl.rollout import Transition, mean_episode_return, training_env
+from trafjax.rl.td3_learner import POLYAK_RATE, TD3, TD3Learner, explore, learn_when
 from trafjax.rl.trainer import (
     PolicyWithMemory,
     StepBudget,
     Trainer,
     check_config_type,
+    copy_tree,
     hyperparameters,
 )
 from trafjax.validation import (
@@ -118,7 +122,7 @@ class HierarchyConfig(StepBudget):
     buffer_size: int = checked(200_000, POSITIVE_INT, "worker steps")  # // meta_period periods
     batch_size: int = checked(128, POSITIVE_INT)
     gamma: float = checked(0.99, FRACTION)  # per env step (worker), per meta-period (manager)
-    tau: float = checked(5e-3, td3.POLYAK_RATE)
+    tau: float = checked(5e-3, POLYAK_RATE)
     actor_lr: float = checked(3e-4, POSITIVE)
     critic_lr: float = checked(3e-4, POSITIVE)
     policy_delay: int = checked(2, POSITIVE_INT)  # worker critic updates per worker actor update
@@ -168,21 +172,9 @@ class HierarchyConfig(StepBudget):
 
 
 @struct.dataclass
-class Level:
-    """One TD3 learner of the hierarchy (twin critics stacked on a leading axis of 2)."""
-
-    actor: dict
-    critic: dict
-    target_actor: dict
-    target_critic: dict
-    actor_opt: optax.OptState
-    critic_opt: optax.OptState
-
-
-@struct.dataclass
 class HierarchyState:
-    manager: Level
-    worker: Level
+    manager: TD3Learner
+    worker: TD3Learner
     log_lambda: jnp.ndarray  # () CHER's log-lambda (constant unless dynamic_lambda)
     lambda_opt: optax.OptState
     buffer: replay.ReplayBuffer  # items: see ``period_item`` (raw observations)
@@ -196,7 +188,7 @@ class HierarchyState:
 
 
 def load_frozen_worker(run_dir: str, seed: int):
-    """The final worker ``Level`` and worker observation statistics of seed ``seed`` of the
+    """The final worker ``TD3Learner`` and worker observation statistics of seed ``seed`` of the
     hierarchy run in ``run_dir`` (host arrays)."""
     from trafjax import runner  # the runner builds trainers: imported here, not at module level
 
@@ -253,11 +245,6 @@ def take_step(x, j):
     return jnp.take_along_axis(x, j.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)[:, 0]
 
 
-def unscale(x, low, high):
-    """Inverse of ``nets.scale_action``: [low, high] -> [-1, 1] (clipped)."""
-    return jnp.clip(2.0 * (x - low) / (high - low) - 1.0, -1.0, 1.0)
-
-
 def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
     """The hierarchy of ``config.variant`` on ``env`` (with ``goal_indices`` and ``goal_space``),
     stepped as ``training_env(env, config.num_envs)``; -> a ``Trainer`` over ``HierarchyState``."""
@@ -268,10 +255,7 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
     venv = training_env(env, config.num_envs)
     idx = tuple(env.goal_indices)
     act_space, goal_space = env.action_space(env_params), env.goal_space(env_params)
-    act_low = np.asarray(act_space.low, np.float32) * np.ones(act_space.shape, np.float32)
-    act_high = np.asarray(act_space.high, np.float32) * np.ones(act_space.shape, np.float32)
-    g_low = np.asarray(goal_space.low, np.float32) * np.ones(goal_space.shape, np.float32)
-    g_high = np.asarray(goal_space.high, np.float32) * np.ones(goal_space.shape, np.float32)
+    (act_low, act_high), (g_low, g_high) = box_bounds(act_space), box_bounds(goal_space)
     act_dim, goal_dim = act_space.shape[0], goal_space.shape[0]
     obs_dim = env.observation_space(env_params).shape[0]
     worker_obs_dim = config.worker_obs_size or obs_dim
@@ -284,11 +268,12 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
     actor_net = nets.DeterministicPolicy(config.actor_hidden, act_dim, config.activation)
     goal_net = nets.DeterministicPolicy(config.actor_hidden, goal_dim, config.activation)
     critic_net = nets.QNet(config.critic_hidden, config.activation)
-    critic_fn = lambda p, o, a: td3.twin_q(critic_net, p, o, a)  # noqa: E731
+    worker_td3 = TD3(actor_net, critic_net, config.huber)
+    manager_td3 = TD3(goal_net, critic_net, config.huber)
     periods_per_unit = config.manager_actor_period // k
 
     def to_goal(raw):
-        return nets.scale_action(raw, g_low, g_high)
+        return scale_action(raw, g_low, g_high)
 
     def norm(stats: RunningStats, obs):
         return stats.normalize(obs) if config.normalize_obs else obs
@@ -312,21 +297,9 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         """The absolute target a goal set at ``meta_obs`` points at."""
         return goals.goal_part(meta_obs, idx) + goal if relative else goal
 
-    def optimizers(hp):
-        return optax.adam(hp["actor_lr"]), optax.adam(hp["critic_lr"])
-
-    def init_level(key, net, in_dim, out_dim, hp):
-        k_actor, k_critic = jax.random.split(key)
-        x0, a0 = jnp.zeros((in_dim,)), jnp.zeros((out_dim,))
-        actor = net.init(k_actor, x0)
-        critic = jax.vmap(critic_net.init, in_axes=(0, None, None))(
-            jax.random.split(k_critic, td3.NUM_CRITICS), x0, a0)
-        actor_tx, critic_tx = optimizers(hp)
-        return Level(actor, critic, td3.copy_tree(actor), td3.copy_tree(critic),
-                     actor_tx.init(actor), critic_tx.init(critic))
-
     def fresh_worker(key, hp):
-        return (init_level(key, actor_net, worker_obs_dim + goal_dim, act_dim, hp),
+        return (worker_td3.init(jax.random.split(key), worker_obs_dim + goal_dim, act_dim,
+                                hp["actor_lr"], hp["critic_lr"]),
                 RunningStats.create(worker_obs_dim))
 
     if frozen:
@@ -343,7 +316,8 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
 
     def init(key, hparams):
         k_manager, k_worker, k_env, key = jax.random.split(key, 4)
-        manager = init_level(k_manager, goal_net, obs_dim, goal_dim, hparams)
+        manager = manager_td3.init(jax.random.split(k_manager), obs_dim, goal_dim,
+                                   hparams["actor_lr"], hparams["critic_lr"])
         worker, worker_stats = (jax.tree.map(jnp.asarray, loaded) if frozen
                                 else fresh_worker(k_worker, hparams))
         log_lambda = jnp.log(jnp.asarray(hparams["cooperative_gain"], jnp.float32))
@@ -354,19 +328,12 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
                               jnp.zeros((k,)), jnp.zeros((k,), bool), jnp.ones((k,), bool),
                               jnp.zeros((goal_dim,)))
         return HierarchyState(manager, worker, log_lambda,
-                              optax.adam(hparams["lambda_lr"]).init(log_lambda),
+                              adam(hparams["lambda_lr"]).init(log_lambda),
                               replay.init(example, config.capacity),
                               RunningStats.create(obs_dim), worker_stats, env_state, obs, key,
-                              jnp.zeros((), jnp.int32), td3.copy_tree(hparams))
+                              jnp.zeros((), jnp.int32), copy_tree(hparams))
 
     # --- acting --------------------------------------------------------------------------------
-
-    def explore(key, mean, uniform, hp):
-        k_noise, k_uniform = jax.random.split(key)
-        noisy = jnp.clip(mean + hp["exploration_noise"] * jax.random.normal(k_noise, mean.shape),
-                         -1.0, 1.0)
-        random = jax.random.uniform(k_uniform, mean.shape, minval=-1.0, maxval=1.0)
-        return jnp.where(uniform, random, noisy)
 
     def meta_period(state: HierarchyState, carry, _):
         """One meta-period of every env: a goal, then k worker steps. -> (carry, (period items
@@ -376,18 +343,18 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
         hp, uniform = state.hparams, state.env_steps < config.random_steps
         key, k_goal = jax.random.split(key)
         stats = state.obs_stats
-        raw_goal = explore(k_goal, goal_net.apply(state.manager.actor, norm(stats, obs)), uniform,
-                           hp)
+        raw_goal = explore(k_goal, manager_td3.act(state.manager, norm(stats, obs)), uniform,
+                           hp["exploration_noise"])
         meta_obs, goal0 = obs, to_goal(raw_goal)
 
         def worker_step(c, _):
             env_state, obs, goal, alive, key = c
             key, k_act, k_env = jax.random.split(key, 3)
-            raw = explore(k_act, actor_net.apply(state.worker.actor,
-                                                 worker_in(state.worker_stats, obs, goal)),
-                          uniform & (not frozen), hp)  # a frozen worker acts on its skills
+            raw = explore(k_act, worker_td3.act(state.worker,
+                                                worker_in(state.worker_stats, obs, goal)),
+                          uniform & (not frozen), hp["exploration_noise"])  # frozen: its skills
             nobs, env_state, reward, term, trunc, info = venv.step(
-                k_env, env_state, nets.scale_action(raw, act_low, act_high), env_params)
+                k_env, env_state, scale_action(raw, act_low, act_high), env_params)
             final = info["final_obs"]
             tr = Transition(obs, raw, reward, term, trunc, final, None,
                             info["returned_episode_return"], info["returned_episode"])
@@ -445,12 +412,13 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
                 config.hiro_candidates, relative, m))(
                 jax.random.split(k_relabel, config.batch_size), p["obs"], p["action"],
                 to_goal(raw_goal), mask)
-            raw_goal = unscale(relabelled, g_low, g_high)
+            raw_goal = unscale_action(relabelled, g_low, g_high)
         elif variant == "hac":
             achieved = jax.vmap(lambda o: goals.achieved_goal(o, idx, relative))(p["obs"])
             relabel = jax.random.uniform(k_relabel, (config.batch_size,)) >= state.hparams[
                 "subgoal_testing_rate"]
-            raw_goal = jnp.where(relabel[:, None], unscale(achieved, g_low, g_high), raw_goal)
+            raw_goal = jnp.where(relabel[:, None], unscale_action(achieved, g_low, g_high),
+                                 raw_goal)
         j = sample_steps(k_step, p["num_valid"])
         meta_obs = p["obs"][:, 0]
         transitions = {"obs": norm(state.obs_stats, meta_obs), "action": raw_goal,
@@ -463,85 +431,46 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
 
     # --- learning ------------------------------------------------------------------------------
 
-    def critic_update(level: Level, net, batch, key, reward_scale, hp):
-        target = td3.td3_targets(
-            key, lambda o: net.apply(level.target_actor, o),
-            lambda o, a: critic_fn(level.target_critic, o, a), batch["next_obs"],
-            batch["reward"] * reward_scale, batch["terminated"], hp["gamma"], hp["target_noise"],
-            hp["target_noise_clip"])
-        critic, critic_opt, info = td3.update_critic(level.critic, level.critic_opt,
-                                                     optimizers(hp)[1], critic_fn, batch["obs"],
-                                                     batch["action"], target, config.huber)
-        return level.replace(critic=critic, critic_opt=critic_opt), info
-
-    def soft_update(level: Level, actor, actor_opt, tau):
-        return level.replace(actor=actor, actor_opt=actor_opt,
-                             target_actor=td3.polyak(level.target_actor, actor, tau),
-                             target_critic=td3.polyak(level.target_critic, level.critic, tau))
-
     def worker_group(state: HierarchyState, _):
         """``policy_delay`` worker critic updates, then one actor and target update."""
-        hp = state.hparams
-
-        def critic_step(s, _):
-            key, k_batch, k_noise = jax.random.split(s.key, 3)
-            batch = worker_batch(s, k_batch)
-            worker, info = critic_update(s.worker, actor_net, batch, k_noise, 1.0, hp)
-            return s.replace(worker=worker, key=key), (info, batch["obs"])
-
-        state, (info, obs) = jax.lax.scan(critic_step, state, None, length=config.policy_delay)
-        w = state.worker
-        q1 = td3.first_critic(w.critic)
-        actor, actor_opt, actor_info = td3.update_actor(
-            w.actor, w.actor_opt, optimizers(hp)[0], actor_net.apply,
-            lambda o, a: critic_net.apply(q1, o, a), obs[-1])
-        state = state.replace(worker=soft_update(w, actor, actor_opt, hp["tau"]))
-        return state, {"worker_" + name: v for name, v in {**info, **actor_info}.items()}
+        worker, key, info, _ = worker_td3.update(
+            state.worker, state.key, lambda k: (worker_batch(state, k), ()), config.policy_delay,
+            state.hparams)
+        return state.replace(worker=worker, key=key), {"worker_" + n: v for n, v in info.items()}
 
     def manager_update(state: HierarchyState):
         """The manager's critic updates of one unit, then its actor (CHER: cooperative) update,
         its targets and (dynamic lambda) log-lambda."""
         hp = state.hparams
 
-        def critic_step(s, _):
-            key, k_batch, k_noise = jax.random.split(s.key, 3)
-            batch, worker_step = manager_batch(s, k_batch)
-            manager, info = critic_update(s.manager, goal_net, batch, k_noise,
-                                          hp["manager_reward_scale"], hp)
-            return s.replace(manager=manager, key=key), (info, batch["obs"], worker_step)
+        def sample(k):
+            batch, worker_step = manager_batch(state, k)
+            return {**batch, "reward": batch["reward"] * hp["manager_reward_scale"]}, worker_step
 
-        state, (info, obs, worker_step) = jax.lax.scan(
-            critic_step, state, None,
-            length=config.manager_actor_period // config.manager_critic_period)
-        m, w = state.manager, state.worker
-        batch = jax.tree.map(lambda x: x[-1], worker_step)
-        q1_m, q1_w = td3.first_critic(m.critic), td3.first_critic(w.critic)
         stats = state.obs_stats  # the closures take raw observations (CHER's goal transition)
-        manager_q = lambda o, g: critic_net.apply(  # noqa: E731
-            q1_m, norm(stats, o), unscale(g, g_low, g_high))
-        worker_q = lambda o, g, a: critic_net.apply(  # noqa: E731
-            q1_w, worker_in(state.worker_stats, o, g), a)
+        q1_w = worker_td3.q1(state.worker)
+        worker_q = lambda o, g, a: q1_w(worker_in(state.worker_stats, o, g), a)  # noqa: E731
         policy = lambda params, o: to_goal(goal_net.apply(params, norm(stats, o)))  # noqa: E731
-        if variant == "cher":
-            lam = jnp.exp(state.log_lambda)
-            actor, actor_opt, loss, _ = td3.gradient_step(
-                lambda p: (cher.manager_actor_loss(p, policy, manager_q, worker_q, batch, lam,
-                                                   idx, relative), None),
-                m.actor, m.actor_opt, optimizers(hp)[0])
-            actor_info = {"actor_loss": loss}
-        else:
-            actor, actor_opt, actor_info = td3.update_actor(
-                m.actor, m.actor_opt, optimizers(hp)[0], goal_net.apply,
-                lambda o, a: critic_net.apply(q1_m, o, a), obs[-1])
-        value = cher.cooperative_term(policy(actor, batch["meta_obs"]), batch, worker_q, idx,
-                                      relative)
+        lam = jnp.exp(state.log_lambda)
+
+        def cooperative(q1_m, batch):
+            manager_q = lambda o, g: q1_m(norm(stats, o), unscale_action(g, g_low, g_high))  # noqa: E731
+            return lambda p: cher.manager_actor_loss(p, policy, manager_q, worker_q, batch, lam,
+                                                     idx, relative)
+
+        manager, key, info, batch = manager_td3.update(
+            state.manager, state.key, sample,
+            config.manager_actor_period // config.manager_critic_period, hp,
+            cooperative if variant == "cher" else None)
+        value = cher.cooperative_term(policy(manager.actor, batch["meta_obs"]), batch, worker_q,
+                                      idx, relative)
         log_lambda, lambda_opt = state.log_lambda, state.lambda_opt
         if config.dynamic_lambda:
             log_lambda, lambda_opt = cher.update_log_lambda(
-                log_lambda, lambda_opt, value, hp["delta"], optax.adam(hp["lambda_lr"]))
-        state = state.replace(manager=soft_update(m, actor, actor_opt, hp["tau"]),
-                              log_lambda=log_lambda, lambda_opt=lambda_opt)
-        info = {"manager_" + name: jnp.mean(v) for name, v in {**info, **actor_info}.items()}
+                log_lambda, lambda_opt, value, hp["delta"], stored_adam(lambda_opt))
+        state = state.replace(manager=manager, key=key, log_lambda=log_lambda,
+                              lambda_opt=lambda_opt)
+        info = {"manager_" + name: jnp.mean(v) for name, v in info.items()}
         lam = jnp.exp(log_lambda) if variant == "cher" else jnp.zeros(())
         return state, {**info, "worker_value": jnp.mean(value), "lambda": lam}
 
@@ -584,7 +513,7 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
 
         started = ((state.env_steps >= config.random_steps)
                    & (state.buffer.size >= config.batch_size))
-        fields, info = td3.learn_when(started, learn, learned(state))
+        fields, info = learn_when(started, learn, learned(state))
         valid = step["valid"].astype(jnp.float32)
         collected = {"worker_reward": jnp.sum(step["r_w"] * valid) / jnp.sum(valid),
                      "goal_error": jnp.sum(step["goal_error"] * valid) / jnp.sum(valid)}
@@ -614,9 +543,9 @@ def make_train(config: HierarchyConfig, env, env_params) -> Trainer:
             goal, t, prev_obs = memory
             held = next_goal(prev_obs, goal, obs)
             goal = jnp.where(t % k == 0, manager_goal(obs), held)
-            action = nets.scale_action(actor_net.apply(state.worker.actor,
-                                                       worker_in(state.worker_stats, obs, goal)),
-                                       act_low, act_high)
+            action = scale_action(worker_td3.act(state.worker,
+                                                 worker_in(state.worker_stats, obs, goal)),
+                                  act_low, act_high)
             return action, (goal, t + 1, obs)
 
         return PolicyWithMemory(init_memory, step)

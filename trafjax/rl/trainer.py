@@ -40,6 +40,11 @@ def hyperparameters(config) -> dict[str, jnp.ndarray]:
             if isinstance(getattr(config, f.name), float)}
 
 
+def copy_tree(tree):
+    """Fresh buffers, so a donated state never aliases its inputs or another of its fields."""
+    return jax.tree.map(lambda x: jnp.array(x, copy=True), tree)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)  # hashed by identity, so jax.jit(trainer) works
 class Trainer:
     init: Callable[..., Any]
