@@ -5,25 +5,11 @@ import json
 
 import numpy as np
 import pytest
+from experiment_files import TINY_PPO_RING
 
 from trafjax import evaluate, train
 
-PPO_RING = """
-algorithm = "ppo"
-env = "ring-v0"
-seeds = 2
-[env_options]
-warmup_steps = 10
-horizon = 40
-[config]
-total_steps = 640
-num_envs = 2
-num_steps = 20
-num_epochs = 1
-num_minibatches = 2
-policy_hidden = [8]
-value_hidden = [8]
-"""
+PPO_RING = TINY_PPO_RING.format(total_steps=640)
 
 CHER_RING = """
 algorithm = "hierarchy"

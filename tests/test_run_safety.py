@@ -17,26 +17,12 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from experiment_files import TINY_PPO_RING
 
 from trafjax import experiments, guards, runner, train
 from trafjax.checkpoint import Checkpointer, CheckpointError, saved_steps
 
-RING = """
-algorithm = "ppo"
-env = "ring-v0"
-seeds = 2
-[env_options]
-warmup_steps = 10
-horizon = 40
-[config]
-total_steps = {total_steps}
-num_envs = 2
-num_steps = 20
-num_epochs = 1
-num_minibatches = 2
-policy_hidden = [8]
-value_hidden = [8]
-"""
+RING = TINY_PPO_RING
 ITERATIONS = 30  # one iteration per chunk (as for any count up to ~37), checkpoints every 5
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -6,26 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from experiment_files import TINY_PPO_RING
 
 from trafjax import experiments, runner, train
 from trafjax.checkpoint import Checkpointer
 
-TINY = """
-algorithm = "ppo"
-env = "ring-v0"
-seeds = 2
-[env_options]
-warmup_steps = 10
-horizon = 40
-[config]
-total_steps = 640
-num_envs = 2
-num_steps = 20
-num_epochs = 1
-num_minibatches = 2
-policy_hidden = [8]
-value_hidden = [8]
-"""
+TINY = TINY_PPO_RING.format(total_steps=640)
 
 
 @pytest.fixture
