@@ -1,14 +1,15 @@
-"""Matplotlib figures of recorded trajectories (numpy arrays, leading time axis)."""
+"""Matplotlib figures of recorded trajectories (numpy arrays, leading time axis).
+
+The backend is left to matplotlib (inline in a notebook; Agg without a display), so importing
+this module never changes how a notebook shows figures.
+"""
 
 from __future__ import annotations
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from trafjax.fileio import atomic_path  # noqa: E402
+from trafjax.fileio import atomic_path
 
 
 def time_space_diagram(time, position, speed, active, *, ring_length=None, title=None,
