@@ -10,14 +10,8 @@ from tasks import GoalPointMass, PointMass, linear_policy_return, policy_return
 
 from trafjax.envs.base import SYNC_AXIS
 from trafjax.hrl import goals
-from trafjax.hrl.hierarchy import (
-    HierarchyConfig,
-    make_train,
-    period_item,
-    period_observations,
-    sample_steps,
-    take_step,
-)
+from trafjax.hrl.hierarchy import HierarchyConfig, make_train
+from trafjax.hrl.periods import period_item, period_observations, sample_steps, take_step
 from trafjax.rl.actions import unscale_action as unscale
 from trafjax.rl.trainer import with_memory
 
