@@ -1,5 +1,6 @@
-"""A run folder's files besides its checkpoints: the rules that keep a new run from mixing with,
-or destroying, what a folder holds, and ``metrics.csv``.
+"""A run folder's files besides its checkpoints' contents: the rules that keep a new run from
+mixing with, or destroying, what a folder holds; ``metrics.csv``; and the bookkeeping of a folder
+while a program trains it (``Cell``, ``record_chunk``: check, log and checkpoint each chunk).
 
 A fresh run goes only into a missing or empty folder (``check_fresh_folder``); ``--overwrite``
 removes a run's own files (``RUN_FILES``, ``checkpoints/``) and nothing else. ``metrics.csv``
@@ -9,13 +10,21 @@ grows by appended blocks of rows and is never rewritten. Checkpoints are ``trafj
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
 import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from trafjax.guards import non_finite
+
+if TYPE_CHECKING:
+    from trafjax.checkpoint import Checkpointer
+    from trafjax.runner import Run
 
 LEARNING_CURVE, TIMESPACE = "learning_curve.png", "timespace.png"
 RUN_FILES = ("config.json", "metrics.csv", "summary.json", LEARNING_CURVE, TIMESPACE)
@@ -99,3 +108,74 @@ def logged_progress(path: Path, upto: int, seeds: int) -> tuple[int, dict]:
         return max((int(r["iteration"]) for r in rows), default=0), started
     except (ValueError, KeyError, TypeError, IndexError) as err:
         raise RunFolderError(f"{path} is damaged ({one_line(err)})") from None
+
+
+def metric_rows(metrics: dict, first_iteration: int, wall_s: float,
+                eval_returns=None) -> list[dict]:
+    """(seeds, chunk) arrays of metrics -> one row per iteration and seed; ``eval_return`` (the
+    periodic evaluation at the chunk's end) on the chunk's last iteration, NaN elsewhere."""
+    arrays = {k: np.asarray(v) for k, v in metrics.items()}
+    seeds, length = next(iter(arrays.values())).shape[:2]
+    rows = []
+    for i in range(length):
+        for s in range(seeds):
+            row = {"iteration": first_iteration + i + 1, "seed": s}
+            row.update({k: float(v[s, i]) for k, v in arrays.items()})
+            if eval_returns is not None:
+                row["eval_return"] = float(eval_returns[s]) if i == length - 1 else float("nan")
+            row["wall_s"] = wall_s
+            rows.append(row)
+    return rows
+
+
+def nan_forward_fill(x: np.ndarray) -> np.ndarray:
+    out = np.array(x, dtype=float)
+    for i in range(1, len(out)):
+        if not np.isfinite(out[i]):
+            out[i] = out[i - 1]
+    return out
+
+
+def checkpoint_tree(states, chunk: int = 0, wall_s: float = 0.0) -> dict:
+    """What a checkpoint holds: the training states, the chunks done and the wall time (s)."""
+    return {"states": states, "chunk": chunk, "wall_s": wall_s}
+
+
+@dataclasses.dataclass
+class Cell:
+    """One run folder that a compiled program trains: its run, folder and checkpoints; the
+    states it starts from (leading seed axis; consumed by ``train_cells``); the chunks done as of
+    its newest checkpoint; its wall time (s) then; the last iteration in its metrics.csv and
+    ``guards.first_bad_metric``'s ``started``; why it stopped early (diverged), once it has."""
+
+    run: Run
+    run_dir: Path
+    ckpt: Checkpointer
+    states: object
+    chunk: int = 0
+    wall_s: float = 0.0
+    last_logged: int = 0
+    started: dict = dataclasses.field(default_factory=dict)
+    failure: str | None = None
+
+
+def record_chunk(cell: Cell, c: int, length: int, metrics: dict, evals, states, elapsed: float,
+                 save: bool) -> None:
+    """After chunk ``c``: check one cell's metrics, evaluation and states (a non-finite one sets
+    ``failure`` and keeps that chunk out of the folder), append its rows to metrics.csv and, if
+    ``save``, checkpoint its states. ``elapsed``: seconds since this session's first chunk."""
+    wall = cell.wall_s + elapsed
+    problem, cell.started = non_finite(metrics, evals, states, cell.started, c * length)
+    if problem is not None:
+        kept = (f"the checkpoint of iteration {cell.chunk * length} is intact" if cell.chunk
+                else "no checkpoint was saved")
+        cell.failure = (f"{problem}; stopped without checkpointing it ({kept}); change the "
+                        "config and start a new run")
+        return
+    rows = [r for r in metric_rows(metrics, c * length, wall, evals)
+            if r["iteration"] > cell.last_logged]
+    if rows:
+        write_rows(cell.run_dir / "metrics.csv", rows)
+    if save:
+        cell.ckpt.save(c + 1, checkpoint_tree(states, c + 1, wall))
+        cell.chunk = c + 1

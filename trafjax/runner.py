@@ -35,15 +35,18 @@ from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
 from trafjax.experiments import Experiment, algorithm_module, from_dict
 from trafjax.fileio import atomic_path, write_text_atomic
-from trafjax.guards import Interrupted, NonFiniteError, non_finite, stop_requests
+from trafjax.guards import Interrupted, NonFiniteError, stop_requests
 from trafjax.rl.trainer import Trainer, policy_episode
 from trafjax.runfolder import (
+    Cell,
     RunFolderError,
     check_fresh_folder,
+    checkpoint_tree,
     clear_run_files,
     logged_progress,
+    nan_forward_fill,
     one_line,
-    write_rows,
+    record_chunk,
 )
 from trafjax.validation import ValidationError
 
@@ -66,9 +69,34 @@ class Run:
         return self.experiment.seeds
 
     def init_states(self):
-        keys = jax.random.split(jax.random.PRNGKey(self.seed), self.num_seeds)
-        init = jax.vmap(self.trainer.init, in_axes=(0, None))
-        return jax.jit(init)(keys, self.trainer.default_hparams)
+        return init_replicas([self])
+
+
+def init_replicas(runs: list[Run]):
+    """The initial states of every seed of every run (of one ``program``), stacked on one
+    replica axis (runs x seeds), from one compiled ``init``: a run's seeds get the keys
+    ``train`` gives them (split from its seed) and its own hyperparameters."""
+    keys = jnp.concatenate([jax.random.split(jax.random.PRNGKey(r.seed), r.num_seeds)
+                            for r in runs])
+    hparams = {k: jnp.concatenate([jnp.full(r.num_seeds, r.trainer.default_hparams[k])
+                                   for r in runs]) for k in runs[0].trainer.default_hparams}
+    return jax.jit(jax.vmap(runs[0].trainer.init, axis_name=SYNC_AXIS))(keys, hparams)
+
+
+def stack_cells(cells: list[Cell]):
+    """-> (the cells' states on one replica axis, each cell's (first, end) replica); the
+    cells give their states up (they are donated to the compiled chunk)."""
+    bounds = np.cumsum([0] + [c.run.num_seeds for c in cells])
+    states = cells[0].states if len(cells) == 1 else jax.tree.map(
+        lambda *x: jnp.concatenate(x), *[c.states for c in cells])
+    for c in cells:
+        c.states = None
+    return states, [(int(lo), int(hi)) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+def take(states, lo: int, hi: int):
+    """Replicas ``lo:hi`` of stacked states."""
+    return jax.tree.map(lambda x: x[lo:hi], states)
 
 
 def check_seed(seed) -> None:
@@ -120,11 +148,6 @@ def load_run(run_dir: str | Path) -> Run:
     return build(*read_config(run_dir))
 
 
-def checkpoint_tree(states, chunk: int = 0, wall_s: float = 0.0) -> dict:
-    """What a checkpoint holds: the training states, the chunks done and the wall time (s)."""
-    return {"states": states, "chunk": chunk, "wall_s": wall_s}
-
-
 def restore_final_states(run: Run, run_dir: str | Path):
     """The training states of the last checkpoint of a run folder (leading seed axis)."""
     ckpt = open_checkpoints(Path(run_dir))
@@ -157,29 +180,11 @@ def make_evaluator(run: Run):
     return jax.jit(jax.vmap(episode, in_axes=(0, None)))
 
 
-def metric_rows(metrics: dict, first_iteration: int, wall_s: float,
-                eval_returns=None) -> list[dict]:
-    """(seeds, chunk) arrays of metrics -> one row per iteration and seed; ``eval_return`` (the
-    periodic evaluation at the chunk's end) on the chunk's last iteration, NaN elsewhere."""
-    arrays = {k: np.asarray(v) for k, v in metrics.items()}
-    seeds, length = next(iter(arrays.values())).shape[:2]
-    rows = []
-    for i in range(length):
-        for s in range(seeds):
-            row = {"iteration": first_iteration + i + 1, "seed": s}
-            row.update({k: float(v[s, i]) for k, v in arrays.items()})
-            if eval_returns is not None:
-                row["eval_return"] = float(eval_returns[s]) if i == length - 1 else float("nan")
-            row["wall_s"] = wall_s
-            rows.append(row)
-    return rows
-
-
-def start_fresh(run: Run, run_dir: Path, overwrite: bool):
+def start_fresh(run: Run, run_dir: Path, overwrite: bool, states=None):
     """Check the folder, and only then clear it (``overwrite``) and write ``config.json``;
-    -> the initial states."""
+    -> the initial states (``states``, default ``run.init_states()``)."""
     check_fresh_folder(run_dir, run.experiment.name, overwrite)
-    states = run.init_states()
+    states = run.init_states() if states is None else states
     if overwrite and run_dir.is_dir():
         clear_run_files(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -224,6 +229,30 @@ def latest_return(metrics: dict, last: float) -> float:
     return float(np.nanmean(final if np.isfinite(final).any() else returns))
 
 
+def open_cell(run: Run, run_dir: str | Path, *, resume: bool = False, overwrite: bool = False,
+              fallback: bool = False, states=None) -> Cell:
+    """A run folder ready to train. Fresh: the folder is checked, then (``overwrite``) cleared
+    and given ``config.json``; it starts from ``states`` (default ``run.init_states()``).
+    ``resume``: restored from the newest checkpoint (``fallback``: the newest intact one).
+    Every check (config, checkpoint, metrics.csv) comes before the first change."""
+    run_dir = Path(run_dir)
+    if not resume:
+        states = start_fresh(run, run_dir, overwrite, states)
+        return Cell(run, run_dir, Checkpointer(run_dir), states)
+    ckpt = open_checkpoints(run_dir)
+    try:
+        step, saved = restore_point(run, run_dir, ckpt, fallback)
+        chunk = int(saved["chunk"])
+        last, started = logged_progress(run_dir / "metrics.csv",
+                                        chunk * chunk_length(run.trainer.num_iterations),
+                                        run.num_seeds)
+        drop_damaged_after(ckpt, step)
+    except BaseException:
+        ckpt.close()
+        raise
+    return Cell(run, run_dir, ckpt, saved["states"], chunk, float(saved["wall_s"]), last, started)
+
+
 def train(experiment: Experiment | Run, run_dir: str | Path, seed: int = 0, *,
           resume: bool = False, overwrite: bool = False, fallback: bool = False,
           progress: bool = True, checkpoint_every: int = 5,
@@ -239,81 +268,73 @@ def train(experiment: Experiment | Run, run_dir: str | Path, seed: int = 0, *,
     early (as an interruption would), for testing resume.
     """
     run = experiment if isinstance(experiment, Run) else build(experiment, seed)
-    run_dir = Path(run_dir)
-    length = chunk_length(run.trainer.num_iterations)
-    if resume:
-        ckpt = open_checkpoints(run_dir)
-        try:  # every check (config, checkpoint, metrics.csv) before the first change
-            step, saved = restore_point(run, run_dir, ckpt, fallback)
-            start = saved["states"], int(saved["chunk"]), float(saved["wall_s"])
-            logged = logged_progress(run_dir / "metrics.csv", start[1] * length, run.num_seeds)
-            drop_damaged_after(ckpt, step)
-        except BaseException:
-            ckpt.close()
-            raise
-    else:
-        start, logged = (start_fresh(run, run_dir, overwrite), 0, 0.0), (0, {})
-        ckpt = Checkpointer(run_dir)
+    cell = open_cell(run, run_dir, resume=resume, overwrite=overwrite, fallback=fallback)
+    trainer = run.trainer
+    bar = tqdm(total=trainer.num_iterations * trainer.steps_per_iteration,
+               initial=cell.chunk * chunk_length(trainer.num_iterations)
+               * trainer.steps_per_iteration, unit="step", unit_scale=True,
+               disable=not progress, desc=run.experiment.name)
     try:
-        with stop_requests(run_dir) as request:
-            states = train_chunks(run, run_dir, ckpt, start, logged, request, progress,
-                                  checkpoint_every, stop_after_chunks)
+        with stop_requests(cell.run_dir) as request:
+            [states] = train_cells([cell], request, bar, checkpoint_every, stop_after_chunks,
+                                   f"python -m trafjax.train --resume {cell.run_dir}")
     finally:
-        ckpt.close()
+        bar.close()
+        cell.ckpt.close()
+    if cell.failure is not None:
+        raise NonFiniteError(cell.failure)
     return run, states
 
 
-def train_chunks(run: Run, run_dir: Path, ckpt: Checkpointer, start: tuple, logged: tuple,
-                 request: dict, progress: bool, checkpoint_every: int,
-                 stop_after_chunks: int | None):
-    """The loop of ``train`` from ``start`` = (states, chunks done, wall s), with ``logged`` =
-    (the last iteration in metrics.csv, ``first_bad_metric``'s ``started``): run a chunk,
-    check it, log it, checkpoint."""
-    (states, start_chunk, wall_before), (last_logged, started) = start, logged
+def train_cells(cells: list[Cell], request: dict, bar, checkpoint_every: int = 5,
+                stop_after_chunks: int | None = None, resume_hint: str = ""):
+    """The loop of ``train`` for cells of one program (their runs differ at most in traced
+    hyperparameters: the caller checks, as ``trafjax.grid_plan`` does) that share a seed and
+    start at the same chunk: their replicas (cells x seeds) run every chunk as one vmapped
+    program, and each cell checks, logs and checkpoints its own seeds. A cell that diverges
+    stops there, its ``failure`` set, while the others go on; SIGINT / SIGTERM (``request``)
+    checkpoints every cell and raises ``Interrupted`` naming ``resume_hint``. ``bar`` counts env
+    steps (one per cell and iteration step). -> each cell's final states."""
+    run, start = cells[0].run, cells[0].chunk
+    if any((c.run.seed, c.chunk) != (run.seed, start) for c in cells):
+        raise ValueError("cells trained together share the seed and the chunk they start at")
     trainer = run.trainer
     length = chunk_length(trainer.num_iterations)
-    num_chunks = trainer.num_iterations // length
     chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, length), axis_name=SYNC_AXIS),
                     donate_argnums=0)
     evaluate = make_evaluator(run)
+    states, bounds = stack_cells(cells)
     steps = length * trainer.steps_per_iteration
-    bar = tqdm(total=trainer.num_iterations * trainer.steps_per_iteration,
-               initial=start_chunk * steps, unit="step", unit_scale=True,
-               disable=not progress, desc=run.experiment.name)
-    t0, last_return, saved_at = time.perf_counter(), float("nan"), start_chunk * length
-    try:
-        for c in range(start_chunk, num_chunks):
-            if stop_after_chunks is not None and c - start_chunk >= stop_after_chunks:
-                break
-            t_chunk = time.perf_counter()
-            states, metrics = chunk(states)
-            metrics = jax.device_get(metrics)
-            evals = None if evaluate is None else np.asarray(
-                evaluate(states, jax.random.PRNGKey(run.seed + 1_000_003 * (c + 1))))
-            wall = wall_before + time.perf_counter() - t0
-            problem, started = non_finite(metrics, evals, states, started, c * length)
-            if problem is not None:
-                kept = (f"the checkpoint of iteration {saved_at} is intact" if saved_at else
-                        "no checkpoint was saved")
-                raise NonFiniteError(f"{problem}; stopped without checkpointing it ({kept}); "
-                                     "change the config and start a new run")
-            rows = [r for r in metric_rows(metrics, c * length, wall, evals)
-                    if r["iteration"] > last_logged]
-            if rows:
-                write_rows(run_dir / "metrics.csv", rows)
-            last_return = latest_return(metrics, last_return)
-            bar.update(steps)
-            bar.set_postfix(ret=f"{last_return:.4g}",
-                            sps=f"{steps * run.num_seeds / (time.perf_counter() - t_chunk):.3g}")
-            if request["signum"] or (c + 1) % checkpoint_every == 0 or c + 1 == num_chunks:
-                ckpt.save(c + 1, checkpoint_tree(states, c + 1, wall))
-                saved_at = (c + 1) * length
-            if request["signum"]:
-                raise Interrupted(request["signum"], f"interrupted at iteration {saved_at}; "
-                                  f"resume with: python -m trafjax.train --resume {run_dir}")
-    finally:
-        bar.close()
-    return states
+    t0, last_return = time.perf_counter(), float("nan")
+    for c in range(start, trainer.num_iterations // length):
+        if stop_after_chunks is not None and c - start >= stop_after_chunks:
+            break
+        t_chunk = time.perf_counter()
+        states, metrics = chunk(states)
+        metrics = jax.device_get(metrics)
+        evals = None if evaluate is None else np.asarray(
+            evaluate(states, jax.random.PRNGKey(run.seed + 1_000_003 * (c + 1))))
+        # read once per boundary: a signal after this (while the chunk is logged or saved)
+        # stops the run at the next boundary, so the iteration it names is always checkpointed
+        stop = request["signum"]
+        save = bool(stop) or (c + 1) % checkpoint_every == 0 or (
+            (c + 1) * length == trainer.num_iterations)
+        elapsed = time.perf_counter() - t0
+        for cell, (lo, hi) in zip(cells, bounds, strict=True):
+            if cell.failure is None:
+                cell_metrics = {k: v[lo:hi] for k, v in metrics.items()}
+                record_chunk(cell, c, length, cell_metrics, None if evals is None else
+                             evals[lo:hi], take(states, lo, hi), elapsed, save)
+        if all(cell.failure for cell in cells):
+            break
+        last_return = latest_return(metrics, last_return)
+        rate = steps * bounds[-1][1] / (time.perf_counter() - t_chunk)
+        bar.update(steps * len(cells))
+        bar.set_postfix(ret=f"{last_return:.4g}", sps=f"{rate:.3g}")
+        if stop:
+            raise Interrupted(stop, f"interrupted at iteration {(c + 1) * length}; "
+                              f"resume with: {resume_hint}")
+    return [take(states, lo, hi) for lo, hi in bounds]
 
 
 def summary(run_dir: str | Path) -> dict:
@@ -349,14 +370,6 @@ def final_policy(run: Run, states, seed_index: int = 0):
     """The deterministic policy (obs -> action) of one seed of ``states``."""
     state = jax.tree.map(lambda x: x[seed_index], states)
     return run.trainer.policy(state)
-
-
-def nan_forward_fill(x: np.ndarray) -> np.ndarray:
-    out = np.array(x, dtype=float)
-    for i in range(1, len(out)):
-        if not np.isfinite(out[i]):
-            out[i] = out[i - 1]
-    return out
 
 
 def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None, label=None,
