@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from experiment_files import TINY_PPO_RING
 
+from trafjax import compile_cache as compile_cache_lib
 from trafjax import experiments, guards, runner, train
 from trafjax.checkpoint import Checkpointer, CheckpointError, saved_steps
 
@@ -307,10 +308,43 @@ def test_stop_requests_record_the_first_signal_and_abort_on_the_second(tmp_path)
     assert signal.getsignal(signal.SIGINT) is previous
 
 
+def test_a_signal_while_a_chunk_is_logged_stops_at_a_checkpointed_boundary(
+        finished, tmp_path, monkeypatch):
+    """SIGINT arriving after the loop decided whether a chunk is checkpointed (here while the
+    chunk's progress is reported; the subprocess tests below hit this window only by chance,
+    under load): the run still stops at a boundary it checkpointed (this one or the next), and
+    the resume ends bit-identical."""
+    toml, full_dir, full_states = finished
+    report, sent = runner.latest_return, []
+
+    def signalled(metrics, last):
+        if not sent:
+            sent.append(signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+        return report(metrics, last)
+
+    monkeypatch.setattr(runner, "latest_return", signalled)
+    out = tmp_path / "cut"
+    with pytest.raises(guards.Interrupted) as info:
+        runner.train(experiments.load(str(toml)), out, progress=False)
+    match = re.fullmatch(r"interrupted at iteration (\d+); resume with: "
+                         r"python -m trafjax\.train --resume (.+)", str(info.value))
+    assert match and info.value.signum == signal.SIGINT, info.value
+    stopped = int(match.group(1))
+    assert stopped in (1, 2) and stopped in saved_steps(out), (stopped, saved_steps(out))
+    assert max(int(r["iteration"]) for r in rows_without_wall(out / "metrics.csv")) == stopped
+    monkeypatch.undo()
+    _, states = runner.train(experiments.load(str(toml)), out, resume=True, progress=False)
+    assert_same_states(states, full_states)
+    assert rows_without_wall(out / "metrics.csv") == rows_without_wall(
+        full_dir / "metrics.csv")
+
+
 def interrupted_run(toml: Path, out: Path, signum: int, cache: Path) -> tuple[int, list[str]]:
-    """Train in a subprocess and send ``signum`` once the first metrics row exists."""
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    """Train in a subprocess and send ``signum`` once the first metrics row exists. The CLI
+    sets its compilation cache itself (``compile_cache.enable``), from ``TRAFJAX_COMPILE_CACHE``:
+    this module's cache, not the user's."""
+    env = {**os.environ, compile_cache_lib.ENV_VAR: str(cache)}
     proc = subprocess.Popen([sys.executable, "-m", "trafjax.train", "--exp", str(toml), "--out",
                              str(out), "--no-progress"], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
