@@ -1,9 +1,15 @@
-"""Ant task throughput on Brax pipelines against MuJoCo's C engine on the same ant model.
+"""Ant task throughput on the ant's pipelines (``mjx``: MuJoCo's MJX called directly; Brax's
+``spring``, ``positional``, ``generalized``) against MuJoCo's C engine on the same ant model.
 
     python benchmarks/ant_throughput.py [--json] [--batch-sizes 1,8,64,256,1024]
         [--pipelines mjx,spring,positional] [--tasks ant-maze-v0,ant-four-rooms-v0,ant-gather-v0]
 
-Parts:
+Brax is optional: without it the Brax pipelines and the ``agreement`` part are left out (a note
+on stderr). Parts:
+- ``agreement``: per task, ``mjx`` against ``brax-mjx`` (Brax's wrapper around the same MJX
+  model and options): 4 envs reset and stepped 50 times with the same keys and random torques;
+  the largest absolute difference of the observations (reset included) and of the rewards, and
+  the first env step at which an observation differs (None: bit-identical).
 - ``physics``: per pipeline, is the physics sound? The ant standing with zero torques for 2 s
   (torso height after, m) and 16 random-torque rollouts of 5 s (mean / max torso height, all
   finite), next to the same for MuJoCo C (``mujoco.mj_step``, the same MJCF). A pipeline is
@@ -20,7 +26,7 @@ Parts:
 - ``walls``: the cost of the analytic walls: the maze with an empty layout (no walls), the maze
   (6 boxes) and Four Rooms (14 boxes) timed in turn at one batch size (256 or the largest below).
 - ``mujoco``: one env stepped by MuJoCo C (``mj_step`` x 5 per env step in a Python loop, random
-  torques), and the ratio of each task's best Brax rate to it.
+  torques), and the ratio of each task's best JAX rate to it.
 
 With ``--json`` it prints one JSON object with all of the above.
 """
@@ -42,8 +48,9 @@ import numpy as np  # noqa: E402
 from jax.sharding import NamedSharding  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 
-from trafjax.ant import AntNavigationEnv, AntPhysics  # noqa: E402
+from trafjax.ant import BRAX_PIPELINES, AntNavigationEnv, AntPhysics  # noqa: E402
 from trafjax.ant.model import CTRL_LIMIT, FRAME_SKIP, ant_xml, init_qpos  # noqa: E402
+from trafjax.ant.physics import brax_pipeline  # noqa: E402
 from trafjax.envs import make  # noqa: E402
 
 TASKS = ("ant-maze-v0", "ant-four-rooms-v0", "ant-gather-v0")
@@ -77,8 +84,8 @@ def mujoco_physics(seconds_stand: float = 2.0, seconds_random: float = 5.0, runs
             "random_z_max": float(zs.max()), "finite": bool(np.all(np.isfinite(zs)))}
 
 
-def brax_physics(pipeline: str, reference: dict, runs: int = 16) -> dict:
-    """The checks of ``mujoco_physics`` on one Brax pipeline (0.1 s steps of ``AntPhysics``)."""
+def pipeline_physics(pipeline: str, reference: dict, runs: int = 16) -> dict:
+    """The checks of ``mujoco_physics`` on one pipeline (0.1 s steps of ``AntPhysics``)."""
     physics = AntPhysics(pipeline)
     q0, qd0 = jnp.asarray(init_qpos()), jnp.zeros(14)
 
@@ -113,27 +120,38 @@ def make_env(task: str, pipeline: str):
     return make(task, pipeline=pipeline)
 
 
-def compiled_rollout(task: str, pipeline: str, batch: int, steps: int, devices: int = 1):
-    """(jitted run(key) -> rewards (steps, batch), key maker): ``steps`` vmapped env steps of
-    ``batch`` envs with random torques in one scan. With ``devices`` > 1 the batch is split over
-    that many XLA host devices (``shard_map``, one CPU thread each)."""
-    env, params = make_env(task, pipeline)
-    local = batch // devices
+def rollout(env, params, batch: int, steps: int, keep_obs: bool = False):
+    """run(key) -> rewards (steps, batch), or with ``keep_obs`` (reset obs (batch, n), obs
+    (steps, batch, n), rewards): ``steps`` vmapped env steps of ``batch`` envs with random
+    torques in one scan."""
 
     def run(key):
-        key = key[0] if key.shape else key  # a block of one key under shard_map
         k_reset, k_run = jax.random.split(key)
-        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, local),
-                                                         params)
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, batch),
+                                                           params)
 
         def body(s, k):
             k_act, k_step = jax.random.split(k)
-            a = jax.random.uniform(k_act, (local, 8), minval=-CTRL_LIMIT, maxval=CTRL_LIMIT)
+            a = jax.random.uniform(k_act, (batch, 8), minval=-CTRL_LIMIT, maxval=CTRL_LIMIT)
             step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-            _, s, reward, *_ = step(jax.random.split(k_step, local), s, a, params)
-            return s, reward
+            o, s, reward, *_ = step(jax.random.split(k_step, batch), s, a, params)
+            return s, ((o, reward) if keep_obs else reward)
 
-        return jax.lax.scan(body, state, jax.random.split(k_run, steps))[1]
+        out = jax.lax.scan(body, state, jax.random.split(k_run, steps))[1]
+        return (obs, *out) if keep_obs else out
+
+    return run
+
+
+def compiled_rollout(task: str, pipeline: str, batch: int, steps: int, devices: int = 1):
+    """(jitted run(key) -> rewards (steps, batch), key maker): ``rollout`` of ``batch`` envs.
+    With ``devices`` > 1 the batch is split over that many XLA host devices (``shard_map``, one
+    CPU thread each)."""
+    env, params = make_env(task, pipeline)
+    local = rollout(env, params, batch // devices, steps)
+
+    def run(key):
+        return local(key[0] if key.shape else key)  # a block of one key under shard_map
 
     if devices == 1:
         return jax.jit(run), jax.random.key
@@ -143,6 +161,34 @@ def compiled_rollout(task: str, pipeline: str, batch: int, steps: int, devices: 
     sharding = NamedSharding(mesh, P("batch"))
     return jax.jit(run), lambda i: jax.device_put(jax.random.split(jax.random.key(i), devices),
                                                   sharding)
+
+
+def agreement(task: str, batch: int = 4, steps: int = 50) -> dict:
+    """``mjx`` against ``brax-mjx`` on ``task``: the same keys and torques, observations and
+    rewards compared (see the module docstring)."""
+    outs = []
+    for pipeline in ("mjx", "brax-mjx"):
+        env, params = make_env(task, pipeline)
+        outs.append(jax.device_get(jax.jit(rollout(env, params, batch, steps, keep_obs=True))(
+            jax.random.key(0))))
+    (obs0_a, obs_a, rew_a), (obs0_b, obs_b, rew_b) = outs
+    obs_a, obs_b = np.concatenate([obs0_a[None], obs_a]), np.concatenate([obs0_b[None], obs_b])
+    diff = np.abs(obs_a - obs_b).reshape(steps + 1, -1).max(-1)  # per env step, 0 = reset
+    differs = np.flatnonzero(diff > 0)
+    return {"task": task, "batch": batch, "steps": steps, "max_abs_obs_diff": float(diff.max()),
+            "max_abs_reward_diff": float(np.abs(rew_a - rew_b).max()),
+            "first_step_differing": int(differs[0]) if differs.size else None,
+            "finite": bool(np.all(np.isfinite(obs_a)) and np.all(np.isfinite(obs_b)))}
+
+
+def has_brax() -> bool:
+    try:
+        brax_pipeline("brax-mjx")
+    except ImportError as e:
+        print(f"note: {e}; the Brax pipelines and the agreement part are left out",
+              file=sys.stderr)
+        return False
+    return True
 
 
 def timed_call(run, key) -> tuple[float, jnp.ndarray]:
@@ -205,16 +251,21 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batch-sizes", default="1,8,64,256,1024")
     p.add_argument("--pipelines", default="mjx,spring,positional,generalized",
-                   help="Brax pipelines to check against MuJoCo C; the sound ones are timed")
+                   help="pipelines to check against MuJoCo C; the sound ones are timed")
     p.add_argument("--tasks", default=",".join(TASKS))
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     batches = [int(b) for b in args.batch_sizes.split(",")]
     tasks = args.tasks.split(",")
 
+    brax = has_brax()
+    agree = [agreement(task) for task in tasks] if brax else []
+    for r in agree:
+        print(json.dumps(r), file=sys.stderr, flush=True)
     reference = mujoco_physics()
-    physics = [reference] + [brax_physics(name, reference)
-                             for name in args.pipelines.split(",")]
+    physics = [reference] + [pipeline_physics(name, reference)
+                             for name in args.pipelines.split(",")
+                             if brax or name not in BRAX_PIPELINES]
     sound = [r["pipeline"] for r in physics if r.get("sound")]
 
     rows = []
@@ -238,13 +289,20 @@ def main(argv=None) -> int:
     mj = mujoco_row()
     ratios = {task: max((r["env_steps_per_s"] for r in rows if r["task"] == task), default=0.0)
               / mj["env_steps_per_s"] for task in tasks}
-    result = {"device": str(jax.devices()[0]), "physics": physics, "rows": rows + [mj],
+    result = {"device": str(jax.devices()[0]), "agreement": agree, "physics": physics,
+              "rows": rows + [mj],
               "walls": walls,
               "mujoco_env_steps_per_s": mj["env_steps_per_s"], "best_ratio_vs_mujoco": ratios}
     if args.json:
         print(json.dumps(result))
         return 0
     print(f"Ant tasks on {result['device']}; one env step = 0.1 s of physics")
+    for r in agree:
+        first = r["first_step_differing"]
+        print(f"mjx vs brax-mjx, {r['task']}: {r['batch']} envs x {r['steps']} steps, max |obs "
+              f"diff| {r['max_abs_obs_diff']:.3g}, max |reward diff| "
+              f"{r['max_abs_reward_diff']:.3g}, "
+              + ("bit-identical" if first is None else f"first differing step {first}"))
     print(f"{'physics':<12} {'stand z':>8} {'rand z mean':>12} {'rand z max':>11} {'sound':>6}")
     for r in physics:
         print(f"{r['pipeline']:<12} {r['stand_z']:>8.3f} {r['random_z_mean']:>12.3f} "
@@ -259,7 +317,7 @@ def main(argv=None) -> int:
         print(f"walls on {walls['pipeline']}, batch {walls['batch']}: time per step vs no walls: "
               f"{cost}")
     for task, ratio in ratios.items():
-        print(f"{task}: best Brax / MuJoCo C = {ratio:.2f}x")
+        print(f"{task}: best JAX / MuJoCo C = {ratio:.2f}x")
     return 0
 
 

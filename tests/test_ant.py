@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("brax")
+pytest.importorskip("mujoco.mjx")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -212,8 +212,8 @@ def test_falling_terminates_with_zero_reward():
     np.testing.assert_allclose(reward, 0.0)
 
 
-def test_registry_without_brax_gives_clear_error():
-    code = ("import sys; sys.modules['brax'] = None\n"
+def test_registry_without_mujoco_gives_clear_error():
+    code = ("import sys; sys.modules['mujoco'] = None\n"
             "import trafjax\n"
             "try:\n    trafjax.envs.make('ant-maze-v0')\n"
             "except ImportError as e:\n    print(e)\n")
@@ -221,6 +221,27 @@ def test_registry_without_brax_gives_clear_error():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, env=env)
     assert 'pip install -e ".[ant]"' in out.stdout
+
+
+def test_ant_tasks_run_without_brax():
+    """The default pipeline calls MuJoCo's MJX directly: with Brax unimportable an ant env is
+    made, reset and stepped, printing nothing else; a Brax pipeline then names the install."""
+    code = ("import sys; sys.modules['brax'] = None\n"
+            "import jax, trafjax\n"
+            "env, params = trafjax.envs.make('ant-maze-v0')\n"
+            "run = jax.jit(lambda k: env.step(k, env.reset(k, params)[1], jax.numpy.ones(8),\n"
+            "                                 params)[0])\n"
+            "obs = run(jax.random.key(0))\n"
+            "print(bool(jax.numpy.all(jax.numpy.isfinite(obs))), obs.shape)\n"
+            "try:\n    trafjax.envs.make('ant-maze-v0', pipeline='spring')\n"
+            "except ImportError as e:\n    print(e)\n")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env)
+    lines = out.stdout.splitlines()
+    assert lines[0] == "True (31,)"
+    assert "needs Brax" in lines[1] and "pip install" in lines[1]
+    assert len(lines) == 2 and "warp" not in out.stderr and "Brax" not in out.stderr
 
 
 def test_an_ant_worker_fits_every_ant_task():

@@ -1,7 +1,9 @@
-"""Brax ant tasks of the HRL chapter: Ant Maze, Ant Four Rooms and Ant Gather.
+"""Ant tasks of the HRL chapter on MuJoCo's MJX: Ant Maze, Ant Four Rooms and Ant Gather.
 
-Needs the ``ant`` extra (``pip install -e ".[ant]"``: Brax and MuJoCo). The envs are registered
-lazily in ``trafjax.envs.registry``, so ``trafjax`` imports without Brax.
+Needs MuJoCo and MJX (the ``ant`` extra, ``pip install -e ".[ant]"``); Brax only for its
+alternative pipelines (``trafjax.ant.physics.BRAX_PIPELINES``), imported when one is chosen.
+The envs are registered lazily in ``trafjax.envs.registry``, so ``trafjax`` imports without
+either. ``docs/ant_physics.md`` says what comes from MJX, what from Brax and what is trafjax's.
 """
 
 from trafjax.ant.envs import (
@@ -10,7 +12,7 @@ from trafjax.ant.envs import (
     AntMazeEnv,
     AntNavigationEnv,
 )
-from trafjax.ant.physics import PIPELINES, AntPhysics
+from trafjax.ant.physics import BRAX_PIPELINES, PIPELINES, AntPhysics, MjxState, PhysicsState
 
-__all__ = ["PIPELINES", "AntFourRoomsEnv", "AntGatherEnv", "AntMazeEnv", "AntNavigationEnv",
-           "AntPhysics"]
+__all__ = ["BRAX_PIPELINES", "PIPELINES", "AntFourRoomsEnv", "AntGatherEnv", "AntMazeEnv",
+           "AntNavigationEnv", "AntPhysics", "MjxState", "PhysicsState"]

@@ -1,11 +1,12 @@
-"""The ant tasks of the HRL chapter (Ch. 4.9; efficient-hrl / h-baselines) on Brax:
+"""The ant tasks of the HRL chapter (Ch. 4.9; efficient-hrl / h-baselines) on MuJoCo's MJX:
 ``ant-maze-v0``, ``ant-four-rooms-v0`` and ``ant-gather-v0``.
 
 Common to all three (numbers in ``reference/parameters.md``, "Ant tasks"):
 
-- Physics: the ant of ``trafjax.ant.model`` on the Brax pipeline of the static option
-  ``pipeline`` (default ``mjx``; see ``trafjax.ant.physics``); one env step = 5 steps of 0.02 s
-  = 0.1 s; horizon 500 steps (``truncated`` at t = 500).
+- Physics: the ant of ``trafjax.ant.model`` on the pipeline of the static option ``pipeline``
+  (default ``mjx``, MuJoCo's MJX; Brax's pipelines for comparison; see ``trafjax.ant.physics``
+  and ``docs/ant_physics.md``); the envs read only the state's ``q`` and ``qd``; one env step
+  = 5 steps of 0.02 s = 0.1 s; horizon 500 steps (``truncated`` at t = 500).
 - Action (8,) motor torques in N m, clipped to [-30, 30], ordered hip_1, ankle_1, ..., ankle_4.
 - Reset: qpos = initial pose (torso at (0, 0, 0.55), hips 0, ankles mid-range) + U(-0.1, 0.1)
   on each of the 15 entries (quaternion renormalised), qvel = 0.1 N(0, 1).
@@ -18,7 +19,7 @@ Common to all three (numbers in ``reference/parameters.md``, "Ant tasks"):
   radius ``wall_radius``), legs may overlap them. Measured by ``benchmarks/ant_throughput.py``
   against the maze without walls on ``mjx``: no measurable cost (+0.0% time per step for the
   maze's 6 boxes, -0.3% for Four Rooms' 14 at batch 256; +0.2% / +0.9% at batch 64), where
-  wall geoms colliding with every body made Brax up to 15x slower.
+  wall geoms colliding with every body made Brax's pipelines up to 15x slower.
 
 Maze and Four Rooms (``AntNavigationEnv``): observation (31,) = qpos, qvel, goal (x, y) (m);
 reward ``-reward_scale * ||xy - goal||`` (0.1 per m); ``info["success"]`` = distance < 5 m (the
@@ -41,7 +42,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.ant.model import CTRL_LIMIT, NQ, NU, NV, init_qpos
-from trafjax.ant.physics import AntPhysics, Pipeline, clip_ctrl
+from trafjax.ant.physics import AntPhysics, PhysicsState, Pipeline, clip_ctrl
 from trafjax.ant.walls import (
     FOUR_ROOMS_CELL,
     FOUR_ROOMS_LAYOUT,
@@ -77,7 +78,7 @@ SENSOR_SPAN = Range(0.0, 2.0 * np.pi, low_open=True)
 """Angular width of the range sensors' fan (bearings are read in [-pi, pi))."""
 
 
-def _reset_physics(key, physics: AntPhysics, qpos_noise, qvel_noise):
+def _reset_physics(key, physics: AntPhysics, qpos_noise, qvel_noise) -> PhysicsState:
     """Noisy initial pipeline state (see the module docstring)."""
     key_q, key_v = jax.random.split(key)
     q = jnp.asarray(init_qpos()) + jax.random.uniform(key_q, (NQ,), minval=-qpos_noise,
@@ -87,7 +88,8 @@ def _reset_physics(key, physics: AntPhysics, qpos_noise, qvel_noise):
     return physics.init(q, qd)
 
 
-def _step_physics(physics: AntPhysics, pstate, action, boxes: np.ndarray, wall_radius):
+def _step_physics(physics: AntPhysics, pstate: PhysicsState, action, boxes: np.ndarray,
+                  wall_radius) -> PhysicsState:
     """0.1 s of physics, then the torso pushed out of the wall ``boxes``."""
     pstate = physics.step(pstate, clip_ctrl(action))
     xy, vxy, _ = push_out(pstate.q[:2], pstate.qd[:2], boxes, wall_radius)
@@ -102,7 +104,7 @@ class AntSpaces:
 
     @property
     def physics(self) -> AntPhysics:
-        """The Brax physics of the env's ``pipeline``."""
+        """The physics of the env's ``pipeline``."""
         return AntPhysics(self.pipeline)
 
     def action_space(self, params) -> Box:
@@ -145,7 +147,7 @@ class AntNavigationParams(Validated):
 
 @struct.dataclass
 class AntNavigationState:
-    physics: object  # Brax pipeline state
+    physics: PhysicsState  # pipeline state: q (15,), qd (14,)
     goal: jnp.ndarray  # (2,) m
     t: jnp.ndarray  # () int32, env steps taken
 
@@ -284,7 +286,7 @@ class AntGatherParams(Validated):
 
 @struct.dataclass
 class AntGatherState:
-    physics: object  # Brax pipeline state
+    physics: PhysicsState  # pipeline state: q (15,), qd (14,)
     objects: jnp.ndarray  # (num_apples + num_bombs, 2) m, apples first
     collected: jnp.ndarray  # (num_apples + num_bombs,) bool
     t: jnp.ndarray  # () int32

@@ -11,6 +11,12 @@ thigh 0.2 sqrt(2) m each, shin 0.4 sqrt(2) m with a foot sphere at its end.
   and 4, -70..-30 deg on legs 2 and 3.
 - 8 motors, gear 1, ctrlrange +-30 (N m), in the order hip_1, ankle_1, ..., hip_4, ankle_4, so
   action i drives qpos[7 + i].
+- Each leg's jointless ``leg_k`` body (efficient-hrl's structure) is fused into the torso when
+  MuJoCo compiles the model (``fusestatic``), as Brax's MJCF loader fuses it. The physics is the
+  same either way, but with four extra welded bodies MJX sums in another float32 order: the qpos
+  of the direct-MJX and the Brax-wrapped pipelines differed by 1e-7 after one env step and, the
+  round-off amplified by contacts and random torques, by 0.58 after 50. Fused, the two are
+  bit-identical (``docs/ant_physics.md``).
 - Contacts: only the torso and the four feet touch the floor (plane); no self-collision and no
   walls. Walls are enforced analytically on the torso (see ``trafjax.ant.walls``), because wall
   geoms colliding with every body made Brax up to 15x slower.
@@ -93,7 +99,7 @@ def ant_xml() -> str:
         f'ctrlrange="{-CTRL_LIMIT} {CTRL_LIMIT}"/>'
         for k in range(1, 5) for j in ("hip", "ankle"))
     return f"""<mujoco model="trafjax_ant">
-  <compiler angle="degree" inertiafromgeom="true"/>
+  <compiler angle="degree" inertiafromgeom="true" fusestatic="true"/>
   <option timestep="{TIMESTEP}" integrator="Euler" cone="pyramidal"/>
   <custom>
     <numeric name="init_qpos" data="{q0}"/>{constants}
