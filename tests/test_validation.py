@@ -283,7 +283,7 @@ def test_any_accepted_ring_simulates_finite_and_overlap_free(num_vehicles, lengt
 
 
 def test_a_nan_ant_action_never_reaches_the_physics():
-    pytest.importorskip("brax")
+    pytest.importorskip("mujoco.mjx")
     env, params = make("ant-maze-v0")
     _, state = env.reset(jax.random.PRNGKey(0), params)
     step = jax.jit(env.step)

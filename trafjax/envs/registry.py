@@ -13,13 +13,13 @@ from trafjax.validation import ValidationError
 
 def _ant(class_name: str) -> Callable[..., Env]:
     """Constructor of the ant env ``trafjax.ant.<class_name>``, imported on first use so that
-    trafjax imports without Brax."""
+    trafjax imports without MuJoCo."""
 
     def build(**options) -> Env:
         try:
             import trafjax.ant as ant
         except ImportError as e:
-            raise ImportError(f"the ant tasks need Brax and MuJoCo ({e}); install them with "
+            raise ImportError(f"the ant tasks need MuJoCo and MJX ({e}); install them with "
                               'pip install -e ".[ant]"') from e
         return getattr(ant, class_name)(**options)
 
