@@ -118,8 +118,26 @@ def build(experiment: Experiment, seed: int = 0) -> Run:
         except (TypeError, ValueError) as err:
             raise ValueError(f"bad env_params {experiment.env_params}: {err}") from None
         env.check_params(env_params)
-    trainer = algorithm_module(experiment.algorithm).make_train(experiment.config, env, env_params)
+    config, inputs = experiment.config, {}
+    if experiment.algorithm == "hierarchy" and config.frozen_worker:  # worker transfer
+        inputs["frozen_worker"] = load_frozen_worker(config.frozen_worker,
+                                                     config.frozen_worker_seed)
+    trainer = algorithm_module(experiment.algorithm).make_train(config, env, env_params, **inputs)
     return Run(experiment, env, env_params, trainer, seed)
+
+
+def load_frozen_worker(run_dir: str | Path, seed: int):
+    """The final worker (``TD3Learner``) and worker observation statistics of seed ``seed`` of
+    the hierarchy run in ``run_dir`` (host arrays), for a hierarchy's ``frozen_worker``."""
+    run = load_run(run_dir)
+    if run.experiment.algorithm != "hierarchy":
+        raise ValueError(f"frozen_worker {run_dir} is a {run.experiment.algorithm} run, not a "
+                         "hierarchy run")
+    if not 0 <= seed < run.num_seeds:
+        raise ValueError(f"frozen_worker_seed {seed} is not a seed of {run_dir} "
+                         f"({run.num_seeds} seeds)")
+    states = restore_final_states(run, run_dir)
+    return jax.tree.map(lambda x: np.asarray(x[seed]), (states.worker, states.worker_stats))
 
 
 def read_config(run_dir: str | Path) -> tuple[Experiment, int]:

@@ -37,10 +37,11 @@ What the worker sees. ``worker_obs_size`` = n restricts the worker's observation
 ant tasks use 29, the ant's own qpos and qvel, leaving the task context - range sensors, the goal's
 position - to the manager), so one worker fits tasks whose observations differ past it. Worker
 transfer (thesis Ch. 4.5.5): ``frozen_worker`` names a hierarchy run folder; seed
-``frozen_worker_seed`` of its final worker (networks, targets and observation statistics) becomes
-this run's worker, acts on its own policy from the first step (only the manager explores at random
-first) and is never updated; the new manager trains as its variant says (CHER's cooperative term
-then uses the frozen worker's critic).
+``frozen_worker_seed`` of its final worker (networks, targets and observation statistics, which
+the runner loads and passes to ``make_train``) becomes this run's worker, acts on its own policy
+from the first step (only the manager explores at random first) and is never updated; the new
+manager trains as its variant says (CHER's cooperative term then uses the frozen worker's
+critic).
 
 Metrics per iteration: ``env_steps``, ``mean_return`` (env episodes ended in it), the worker's
 and manager's ``*_critic_loss``, ``*_q_mean`` and ``*_actor_loss``, ``worker_value`` (mean
@@ -57,7 +58,6 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from trafjax.hrl import cher, periods
 from trafjax.hrl.goals import Goals
@@ -163,22 +163,6 @@ RELABEL: dict[str, periods.Relabel] = {"hrl": "none", "cher": "none", "hiro": "h
 LEARNED = ("manager", "worker", "log_lambda", "lambda_opt", "key")  # what updates change
 
 
-def load_frozen_worker(run_dir: str, seed: int):
-    """The final worker ``TD3Learner`` and worker observation statistics of seed ``seed`` of the
-    hierarchy run in ``run_dir`` (host arrays)."""
-    from trafjax import runner  # the runner builds trainers: imported here, not at module level
-
-    run = runner.load_run(run_dir)
-    if run.experiment.algorithm != "hierarchy":
-        raise ValueError(f"frozen_worker {run_dir} is a {run.experiment.algorithm} run, not a "
-                         "hierarchy run")
-    if not 0 <= seed < run.num_seeds:
-        raise ValueError(f"frozen_worker_seed {seed} is not a seed of {run_dir} "
-                         f"({run.num_seeds} seeds)")
-    states = runner.restore_final_states(run, run_dir)
-    return jax.tree.map(lambda x: np.asarray(x[seed]), (states.worker, states.worker_stats))
-
-
 def check_worker_fits(worker, expected, config: HierarchyConfig, goals: Goals,
                       act_dim: int) -> None:
     """Raise ``ValueError`` unless the loaded ``worker`` has the structure and shapes of
@@ -196,7 +180,7 @@ def make_train(config: HierarchyConfig, env, env_params, frozen_worker=None) -> 
     """The hierarchy of ``config.variant`` on the ``GoalEnv`` ``env``, stepped as
     ``training_env(env, config.num_envs)``; -> a ``Trainer`` over ``HierarchyState``.
     ``frozen_worker``: the (``TD3Learner``, ``RunningStats``) of the run ``config.frozen_worker``
-    names (``load_frozen_worker``; loaded here when not given)."""
+    names, as ``runner.load_frozen_worker`` loads it (needed exactly when that is set)."""
     check_config_type(config, HierarchyConfig)
     goals = Goals.of_env(env, env_params, config.relative_goals, config.worker_obs_size)
     act_low, act_high = box_bounds(env.action_space(env_params))
@@ -218,7 +202,8 @@ def make_train(config: HierarchyConfig, env, env_params, frozen_worker=None) -> 
 
     if frozen:
         if frozen_worker is None:
-            frozen_worker = load_frozen_worker(config.frozen_worker, config.frozen_worker_seed)
+            raise ValueError(f"frozen_worker = {config.frozen_worker!r}: pass that run's worker "
+                             "as make_train's frozen_worker (runner.load_frozen_worker)")
         check_worker_fits(frozen_worker, jax.eval_shape(
             fresh_worker, jax.random.PRNGKey(0), hyperparameters(config)), config, goals, act_dim)
 
