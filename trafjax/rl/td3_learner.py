@@ -137,6 +137,7 @@ class TD3:
         return lambda obs, action: self.critic_net.apply(params, obs, action)
 
     def critic_fn(self, params, obs, action):
+        """Both critics of stacked ``params`` -> (NUM_CRITICS, ...)."""
         return twin_q(self.critic_net, params, obs, action)
 
     def critic_update(self, learner: TD3Learner, key, batch: dict, hp) -> tuple[TD3Learner, dict]:
