@@ -80,7 +80,9 @@ def markdown(spec: Spec, table: list[dict], elapsed_s: float) -> str:
         programs[r["program"]] = max(programs.get(r["program"], 0.0), r["wall_s"] if
                                      math.isfinite(r["wall_s"]) else 0.0)
     total = sum(programs.values())
-    lines += ["", f"{len(table)} cells in {len(programs)} compiled program(s); training wall "
+    lines += ["", "return: the final periodic evaluation of each seed's deterministic policy "
+              "(the last training-episode return where the env has none); std over seeds.", "",
+              f"{len(table)} cells in {len(programs)} compiled program(s); training wall "
               f"time of the programs {total:.0f} s in all; this invocation took "
               f"{elapsed_s:.0f} s.", ""]
     return "\n".join(lines)

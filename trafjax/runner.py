@@ -4,7 +4,9 @@ bar, ``metrics.csv``, orbax checkpoints, resume, and plots at the end.
 
 The host sees the run only between chunks; inside a chunk everything (env steps, buffer writes,
 updates) is one XLA program. Chunking does not change the result: a run resumed from a checkpoint
-ends exactly where an uninterrupted run from the same seed does.
+ends exactly where an uninterrupted run from the same seed does. ``train_cells`` runs the same
+loop for several run folders at once (a grid's cells, which differ only in traced
+hyperparameters), as one program over cells x seeds.
 
 No silent wrong answers, no lost data. Every check (config, env, seed, the run folder) happens
 before anything is written; a fresh run refuses a non-empty folder unless ``overwrite``, which
