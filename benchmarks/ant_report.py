@@ -44,7 +44,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from trafjax import runner  # noqa: E402
+from trafjax import runfolder, runner  # noqa: E402
 from trafjax.ant.plot import plot_topdown  # noqa: E402
 from trafjax.rl.trainer import EpisodeStep, PolicyWithMemory, policy_episode  # noqa: E402
 
@@ -182,9 +182,9 @@ def curves_figure(runs: Path, path: Path) -> None:
     thousands = matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1e3:g}k")
     for column, (task, found) in enumerate(tasks.items()):
         for label, run_dir in found:
-            runner.learning_curve(run_dir, ax=axes[0, column], label=label)
+            runfolder.learning_curve(run_dir, ax=axes[0, column], label=label)
             if label != METHODS["td3"]:
-                runner.learning_curve(run_dir, ax=axes[1, column], label=label,
+                runfolder.learning_curve(run_dir, ax=axes[1, column], label=label,
                                       column="goal_error")
         axes[0, column].set_title(TASKS[task])
         axes[0, column].set_xlabel("")
@@ -218,8 +218,8 @@ def main(argv=None) -> int:
             if not (run_dir / "summary.json").is_file():
                 continue
             run, states = load(run_dir)
-            info = runner.summary(run_dir)
-            error = runner.final_metric(run_dir, "goal_error")
+            info = runfolder.summary(run_dir)
+            error = runfolder.final_metric(run_dir, "goal_error")
             lead = (f"| {label} | {run.num_seeds} | {info['env_steps']:.0f} | "
                     f"{info['wall_s']:.0f} | {number(error, '.3f')}")
             if not header_printed:
@@ -250,7 +250,7 @@ def main(argv=None) -> int:
                 print("|---" * 11 + "|")
                 header_printed = True
             corners, reach = corner_numbers(run, states, keys)
-            info = runner.summary(run_dir)
+            info = runfolder.summary(run_dir)
             print(f"| {TASKS[task]} | {METHODS[method]} | {run.num_seeds} | "
                   f"{info['env_steps']:.0f} | {number(reach)} | {corner_row(corners)} |")
     topdown_figure(args.runs, keys, args.figures / "ant_topdown.png")

@@ -31,7 +31,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from trafjax import runner  # noqa: E402
+from trafjax import runfolder, runner  # noqa: E402
 from trafjax.envs import make  # noqa: E402
 from trafjax.hrl import goals  # noqa: E402
 from trafjax.rl.trainer import EpisodeStep, PolicyWithMemory, policy_episode  # noqa: E402
@@ -139,15 +139,15 @@ def main(argv=None) -> int:
             states = runner.restore_final_states(run, run_dir)
             policies = seed_policies(run, states)
             numbers = summarise(evaluate_policies(run.env, run.env_params, policies, keys))
-            info = runner.summary(run_dir)
-            final_lambda = runner.final_metric(run_dir, "lambda")
+            info = runfolder.summary(run_dir)
+            final_lambda = runfolder.final_metric(run_dir, "lambda")
             lam = "" if np.isnan(final_lambda) else f"{final_lambda:.3g}"
             goal_error = "" if np.isnan(numbers["goal_error"]) else f"{numbers['goal_error']:.2f}"
             print(f"| {label} | {run.num_seeds} | {info['env_steps']:.0f} | {info['wall_s']:.0f} "
                   f"| {numbers['return']:.4g} | {numbers['mean_speed']:.2f} | "
                   f"{numbers['throughput']:.0f} | {numbers['collisions']:.1f} | {goal_error} "
                   f"| {lam} |")
-            runner.learning_curve(run_dir, ax=axes[t_index], label=label)
+            runfolder.learning_curve(run_dir, ax=axes[t_index], label=label)
             if best is None or numbers["return"] > best[1]:
                 best = (label, numbers["return"], run, policies[0])
             if task == "ring" and method in ("hrl", "cher"):

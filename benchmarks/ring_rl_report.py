@@ -19,7 +19,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from trafjax import runner  # noqa: E402
+from trafjax import runfolder, runner  # noqa: E402
 from trafjax.evaluate import evaluate_run, policy_timespace  # noqa: E402
 
 LENGTHS = [220, 230, 240, 250, 260, 270]
@@ -46,7 +46,7 @@ def main(argv=None) -> int:
                   f"{r['mean_speed'] / r['uniform_flow_speed']:.3f} | {seeds} | {r['mpg']:.2f} | "
                   f"{r['mean_abs_accel']:.3f} | {r['collisions']} |")
         run = runner.load_run(run_dir)
-        runner.learning_curve(run_dir, ax=ax, label=run.experiment.name)
+        runfolder.learning_curve(run_dir, ax=ax, label=run.experiment.name)
         states = runner.restore_final_states(run, run_dir)
         policy_timespace(run.env, run.env_params, runner.final_policy(run, states),
                          args.figures / f"ring_timespace_{run.experiment.name}.png",

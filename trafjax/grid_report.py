@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trafjax import runner
+from trafjax import runfolder
 from trafjax.fileio import atomic_path, write_text_atomic
 from trafjax.grid_plan import Cell, Spec, label
 
@@ -141,7 +141,7 @@ def figure(path: Path, spec: Spec, table: list[dict], out: Path) -> None:
     else:
         for r in table:
             if (out / r["cell"] / "metrics.csv").is_file():
-                runner.learning_curve(out / r["cell"], ax=ax, label=r["cell"])
+                runfolder.learning_curve(out / r["cell"], ax=ax, label=r["cell"])
     ax.set_title(f"{spec.experiment['name']}: {spec.experiment['seeds']} seeds per cell")
     fig.tight_layout()
     with atomic_path(path) as tmp:

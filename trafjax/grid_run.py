@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from trafjax import runner
+from trafjax import runfolder, runner
 from trafjax.checkpoint import saved_steps
 from trafjax.fileio import write_text_atomic
 from trafjax.grid_plan import Cell
@@ -107,9 +107,9 @@ def finish_cell(cell, states, shown_dir: Path) -> None:
         result = {"run_dir": str(shown_dir), "status": "done"}
     else:
         if logged:
-            runner.learning_curve(out, out / LEARNING_CURVE)
+            runfolder.learning_curve(out, out / LEARNING_CURVE)
         result = {"run_dir": str(shown_dir), "status": "diverged", "failure": cell.failure}
-    result.update(runner.summary(out) if logged else {})
+    result.update(runfolder.summary(out) if logged else {})
     write_text_atomic(out / SUMMARY, json.dumps(result, indent=2))
 
 

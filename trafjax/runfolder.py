@@ -1,6 +1,7 @@
 """A run folder's files besides its checkpoints' contents: the rules that keep a new run from
 mixing with, or destroying, what a folder holds; ``metrics.csv``; and the bookkeeping of a folder
-while a program trains it (``Cell``, ``record_chunk``: check, log and checkpoint each chunk).
+while a program trains it (``Cell``, ``record_chunk``: check, log and checkpoint each chunk);
+what a finished folder reports (``summary``, ``final_metric``, ``learning_curve``).
 
 A fresh run goes only into a missing or empty folder (``check_fresh_folder``); ``--overwrite``
 removes a run's own files (``RUN_FILES``, ``checkpoints/``) and nothing else. ``metrics.csv``
@@ -15,11 +16,13 @@ import io
 import json
 import math
 import shutil
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from trafjax.fileio import atomic_path
 from trafjax.guards import non_finite
 
 if TYPE_CHECKING:
@@ -179,3 +182,73 @@ def record_chunk(cell: Cell, c: int, length: int, metrics: dict, evals, states, 
     if save:
         cell.ckpt.save(c + 1, checkpoint_tree(states, c + 1, wall))
         cell.chunk = c + 1
+
+
+def summary(run_dir: str | Path) -> dict:
+    """Final numbers of a run folder from its metrics.csv."""
+    with (Path(run_dir) / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    column = "policy_return" if "policy_return" in rows[0] else "mean_return"
+    last = max(int(r["iteration"]) for r in rows)
+    final = [r for r in rows if int(r["iteration"]) == last]
+    seeds = sorted({int(r["seed"]) for r in rows})
+    returns = [float(nan_forward_fill([float(r[column]) for r in rows
+                                       if int(r["seed"]) == s])[-1]) for s in seeds]
+    out = {"iterations": last, "env_steps": float(final[0]["env_steps"]),
+           "wall_s": float(final[0]["wall_s"]), "final_mean_return": returns}
+    if "eval_return" in rows[0]:
+        out["final_eval_return"] = [float(r["eval_return"]) for r in final]
+    return out
+
+
+def final_metric(run_dir: str | Path, name: str) -> float:
+    """Mean over seeds of the last finite value of metric ``name`` (NaN if there is none)."""
+    with (Path(run_dir) / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows or name not in rows[0]:
+        return float("nan")
+    seeds = sorted({int(r["seed"]) for r in rows})
+    last = [nan_forward_fill([float(r[name]) for r in rows if int(r["seed"]) == s])[-1]
+            for s in seeds]
+    return float(np.nanmean(last)) if np.isfinite(last).any() else float("nan")
+
+
+def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None, label=None,
+                   column: str | None = None):
+    """Mean and min-max band over seeds of ``column`` (default: the episode return,
+    ``mean_return`` or ``policy_return``) against env steps."""
+    import matplotlib.pyplot as plt
+
+    with (Path(run_dir) / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    # gradient-free learners report the unperturbed policy's return apart from the population's
+    ylabel = column or "episode return"
+    column = column or ("policy_return" if "policy_return" in rows[0] else "mean_return")
+    seeds = sorted({int(r["seed"]) for r in rows})
+    steps = np.array(sorted({float(r["env_steps"]) for r in rows}))
+    curves = np.full((len(seeds), len(steps)), np.nan)
+    index = {s: i for i, s in enumerate(steps)}
+    for r in rows:
+        curves[int(r["seed"]), index[float(r["env_steps"])]] = float(r[column])
+    curves = np.stack([nan_forward_fill(c) for c in curves])
+    if not np.isfinite(curves).any():
+        curves = np.zeros_like(curves)  # no episode finished yet: an empty curve
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(6, 3.8), dpi=120)
+    with warnings.catch_warnings():  # iterations before the first finished episode are NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean, low, high = np.nanmean(curves, 0), np.nanmin(curves, 0), np.nanmax(curves, 0)
+    line, = ax.plot(steps, mean, label=label or f"{len(seeds)} seeds, mean")
+    ax.fill_between(steps, low, high, alpha=0.25, color=line.get_color())
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(ylabel)
+    ax.legend()
+    if own:
+        fig.tight_layout()
+        if path is not None:
+            with atomic_path(path) as tmp:
+                fig.savefig(tmp)
+        plt.close(fig)
+    return ax
+

@@ -18,13 +18,11 @@ checkpointed). SIGINT / SIGTERM stop the run at the next chunk boundary with a c
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import jax
@@ -36,7 +34,7 @@ from trafjax.checkpoint import Checkpointer, CheckpointError, damage, open_check
 from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
 from trafjax.experiments import Experiment, algorithm_module, from_dict
-from trafjax.fileio import atomic_path, write_text_atomic
+from trafjax.fileio import write_text_atomic
 from trafjax.guards import Interrupted, NonFiniteError, stop_requests
 from trafjax.rl.trainer import Trainer, policy_episode
 from trafjax.runfolder import (
@@ -46,7 +44,6 @@ from trafjax.runfolder import (
     checkpoint_tree,
     clear_run_files,
     logged_progress,
-    nan_forward_fill,
     one_line,
     record_chunk,
 )
@@ -357,80 +354,7 @@ def train_cells(cells: list[Cell], request: dict, bar, checkpoint_every: int = 5
     return [take(states, lo, hi) for lo, hi in bounds]
 
 
-def summary(run_dir: str | Path) -> dict:
-    """Final numbers of a run folder from its metrics.csv."""
-    with (Path(run_dir) / "metrics.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    column = "policy_return" if "policy_return" in rows[0] else "mean_return"
-    last = max(int(r["iteration"]) for r in rows)
-    final = [r for r in rows if int(r["iteration"]) == last]
-    seeds = sorted({int(r["seed"]) for r in rows})
-    returns = [float(nan_forward_fill([float(r[column]) for r in rows
-                                       if int(r["seed"]) == s])[-1]) for s in seeds]
-    out = {"iterations": last, "env_steps": float(final[0]["env_steps"]),
-           "wall_s": float(final[0]["wall_s"]), "final_mean_return": returns}
-    if "eval_return" in rows[0]:
-        out["final_eval_return"] = [float(r["eval_return"]) for r in final]
-    return out
-
-
-def final_metric(run_dir: str | Path, name: str) -> float:
-    """Mean over seeds of the last finite value of metric ``name`` (NaN if there is none)."""
-    with (Path(run_dir) / "metrics.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows or name not in rows[0]:
-        return float("nan")
-    seeds = sorted({int(r["seed"]) for r in rows})
-    last = [nan_forward_fill([float(r[name]) for r in rows if int(r["seed"]) == s])[-1]
-            for s in seeds]
-    return float(np.nanmean(last)) if np.isfinite(last).any() else float("nan")
-
-
 def final_policy(run: Run, states, seed_index: int = 0):
     """The deterministic policy (obs -> action) of one seed of ``states``."""
     state = jax.tree.map(lambda x: x[seed_index], states)
     return run.trainer.policy(state)
-
-
-def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None, label=None,
-                   column: str | None = None):
-    """Mean and min-max band over seeds of ``column`` (default: the episode return,
-    ``mean_return`` or ``policy_return``) against env steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with (Path(run_dir) / "metrics.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    # gradient-free learners report the unperturbed policy's return apart from the population's
-    ylabel = column or "episode return"
-    column = column or ("policy_return" if "policy_return" in rows[0] else "mean_return")
-    seeds = sorted({int(r["seed"]) for r in rows})
-    steps = np.array(sorted({float(r["env_steps"]) for r in rows}))
-    curves = np.full((len(seeds), len(steps)), np.nan)
-    index = {s: i for i, s in enumerate(steps)}
-    for r in rows:
-        curves[int(r["seed"]), index[float(r["env_steps"])]] = float(r[column])
-    curves = np.stack([nan_forward_fill(c) for c in curves])
-    if not np.isfinite(curves).any():
-        curves = np.zeros_like(curves)  # no episode finished yet: an empty curve
-    own = ax is None
-    if own:
-        fig, ax = plt.subplots(figsize=(6, 3.8), dpi=120)
-    with warnings.catch_warnings():  # iterations before the first finished episode are NaN
-        warnings.simplefilter("ignore", RuntimeWarning)
-        mean, low, high = np.nanmean(curves, 0), np.nanmin(curves, 0), np.nanmax(curves, 0)
-    line, = ax.plot(steps, mean, label=label or f"{len(seeds)} seeds, mean")
-    ax.fill_between(steps, low, high, alpha=0.25, color=line.get_color())
-    ax.set_xlabel("env steps")
-    ax.set_ylabel(ylabel)
-    ax.legend()
-    if own:
-        fig.tight_layout()
-        if path is not None:
-            with atomic_path(path) as tmp:
-                fig.savefig(tmp)
-        plt.close(fig)
-    return ax
-

@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-from trafjax import compile_cache, experiments, runner
+from trafjax import compile_cache, experiments, runfolder, runner
 from trafjax.checkpoint import CheckpointError
 from trafjax.fileio import atomic_path, write_text_atomic
 from trafjax.guards import NonFiniteError
@@ -101,7 +101,7 @@ def prepare(args) -> tuple[runner.Run, Path]:
 def plot_results(run, states, out: Path) -> None:
     """Learning curve, and a time-space diagram of seed 0's policy on traffic envs (each
     written atomically)."""
-    runner.learning_curve(out, out / LEARNING_CURVE)
+    runfolder.learning_curve(out, out / LEARNING_CURVE)
     if hasattr(run.env, "scenario") and hasattr(run.env, "horizon"):
         from trafjax.evaluate import policy_timespace
 
@@ -150,7 +150,7 @@ def train_cli(args) -> int:
     except (NonFiniteError, OSError) as err:
         return error(err, 1)
     plot_results(run, states, out)
-    result = {"run_dir": str(out), **runner.summary(out)}
+    result = {"run_dir": str(out), **runfolder.summary(out)}
     write_text_atomic(out / "summary.json", json.dumps(result, indent=2))
     print(json.dumps(result) if args.json else
           f"done: {result['env_steps']:.3g} env steps in {result['wall_s']:.0f} s; final mean "
