@@ -1,5 +1,5 @@
 """Fuel model tests (``trafjax.sim.energy``) against values computed by hand from the coefficient
-tables of ``reference/parameters.md`` (Ch. 6.8.1)."""
+tables of the thesis (Ch. 6.8.1)."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +8,7 @@ import pytest
 
 from trafjax.sim import energy
 
-# RAV4 v2 coefficients (parameters.md), repeated here so the test is independent of the module
+# RAV4 v2 coefficients (thesis Ch. 6.8.1), repeated here so the test is independent of the module
 C0, C1, C3 = 0.14631964767035743, 0.012179045946260292, 2.7432588728174234e-05
 P0, P1, P2 = 0.04553801347643801, 0.047436831067050676, 0.0018022443124799303
 Q1, BETA0 = 0.02609037187916979, 0.013111753095302022
@@ -32,7 +32,7 @@ def test_rav4_v2_steady_speed_mpg(v, expected_mpg):
     accel = jnp.zeros((steps,))
     mpg = float(energy.mpg(energy.RAV4_V2, speed, accel, dt=0.1))
     assert mpg == pytest.approx(expected_mpg, rel=1e-4)
-    # parameters.md rounds these to 59.7 / 57.9 / 42.3
+    # the thesis rounds these to 59.7 / 57.9 / 42.3
     assert round(mpg, 1) == {10.0: 59.7, 20.0: 57.9, 30.0: 42.3}[v]
 
 

@@ -1,6 +1,6 @@
 """Formula tests of ``trafjax.sim.models`` against values computed by hand.
 
-Defaults used below (``reference/parameters.md``): IDM v0 30, T 1, a 1, b 1.5, delta 4, s0 2;
+Defaults used below (Flow's, as the thesis uses them): IDM v0 30, T 1, a 1, b 1.5, delta 4, s0 2;
 OVM alpha 1, beta 1, h_st 2, h_go 15, v_max 30; Bando FTL alpha 0.5, beta 20, h_st 2, v_max 32;
 Gipps v0 30, acc 1.5, b -1, b_l -1, s0 2, tau 1.
 """
@@ -175,7 +175,7 @@ def test_equilibrium_speed_ring_260_22():
     p = models.IDMParams()
     gap = 260.0 / 22.0 - 5.0  # 6.8181818 m
     v_star = models.equilibrium_speed(models.idm_accel, p, jnp.float32(gap))
-    # parameters.md: about 4.82 m/s. By hand: (2 + v)/6.81818 = sqrt(1 - (v/30)^4) ~ 0.999667
+    # the thesis: about 4.82 m/s. By hand: (2 + v)/6.81818 = sqrt(1 - (v/30)^4) ~ 0.999667
     # -> v ~ 6.81818*0.999667 - 2 = 4.8159
     assert abs(float(v_star) - 4.82) < 0.01
     assert abs(float(v_star) - 4.8159) < 1e-3

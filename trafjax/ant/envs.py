@@ -1,7 +1,7 @@
 """The ant tasks of the HRL chapter (Ch. 4.9; efficient-hrl / h-baselines) on MuJoCo's MJX:
 ``ant-maze-v0``, ``ant-four-rooms-v0`` and ``ant-gather-v0``.
 
-Common to all three (numbers in ``reference/parameters.md``, "Ant tasks"):
+Common to all three (numbers from the thesis, Ch. 4.9.1, and the tasks' usual definitions):
 
 - Physics: the ant of ``trafjax.ant.model`` on the pipeline of the static option ``pipeline``
   (default ``mjx``, MuJoCo's MJX; Brax's pipelines for comparison; see ``trafjax.ant.physics``

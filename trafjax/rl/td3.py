@@ -63,7 +63,7 @@ from trafjax.validation import (
 @dataclasses.dataclass(frozen=True)
 class TD3Config(StepBudget):
     """TD3 settings, each with its valid range (checked on construction); defaults are those of
-    TD3 as used for CHER (parameters.md), with one gradient step per env step. Floats are traced
+    TD3 as used for CHER (thesis Ch. 4.10), with one gradient step per env step. Floats are traced
     hyperparameters; the rest is static. Noise scales are in half-ranges of the action box."""
 
     total_steps: int = checked(1_000_000, POSITIVE_INT, "env steps")  # all envs, whole iterations

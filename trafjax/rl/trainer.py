@@ -10,7 +10,7 @@ An algorithm's ``make_train(config, env, env_params)`` returns a ``Trainer``:
   a policy with memory (a manager holding its goal for k steps) returns a ``PolicyWithMemory``
   instead, and evaluators step any policy through ``with_memory``.
 
-``trainer(key)`` is the pure ``train(key)`` of DESIGN.md: ``init`` then ``num_iterations``
+``trainer(key)`` is the pure ``train(key)`` of ``docs/design.md``: ``init`` then ``num_iterations``
 iterations in one ``lax.scan``. ``jax.vmap(trainer, axis_name=SYNC_AXIS)(keys)`` runs seeds;
 floats of the config are traced *hyperparameters* (``hparams``), so
 ``jax.vmap(trainer, axis_name=SYNC_AXIS)(keys, hparams)`` sweeps them with one compilation. (The
