@@ -95,8 +95,8 @@ Variant = Literal["hrl", "cher", "hiro", "hac"]
 @dataclasses.dataclass(frozen=True)
 class HierarchyConfig(StepBudget):
     """Settings of the hierarchy, each with its valid range (checked on construction); defaults
-    are the thesis's (Ch. 4.10: TD3 as used for CHER, and the hierarchy's schedule). Floats are traced
-    hyperparameters; the rest is static. Noise scales are in half-ranges of the action (goal)
+    are the thesis's (Ch. 4.10: TD3 as used for CHER, and the hierarchy's schedule). Floats are
+    traced hyperparameters; the rest is static. Noise scales are in half-ranges of the action (goal)
     box, at both levels."""
 
     variant: Variant = "hrl"
