@@ -11,26 +11,12 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from experiment_files import TINY_PPO_RING
 
 from trafjax import experiments, grid, grid_plan, runner, train
 from trafjax.checkpoint import saved_steps
 
-TINY = """
-algorithm = "ppo"
-env = "ring-v0"
-seeds = 2
-[env_options]
-warmup_steps = 10
-horizon = 40
-[config]
-total_steps = 320
-num_envs = 2
-num_steps = 20
-num_epochs = 1
-num_minibatches = 2
-policy_hidden = [8]
-value_hidden = [8]
-"""
+TINY = TINY_PPO_RING.format(total_steps=320)
 GRID = ["--grid", "policy_hidden=[8],[16]", "--grid", "lr=1e-3,3e-4", "--seeds", "2"]
 """Hidden sizes change the program's shapes, lr is traced: two programs of two cells."""
 CELL = "policy_hidden=8,lr=0.001"
