@@ -17,3 +17,24 @@ policy_hidden = [8]
 value_hidden = [8]
 """
 """PPO on a 40-step ring-v0, 2 seeds, 40 env steps per iteration: format ``total_steps``."""
+
+TINY_CHER = """
+algorithm = "hierarchy"
+env = "{env}"
+seeds = {seeds}
+[env_options]
+warmup_steps = 20
+horizon = 60
+{env_options}
+[config]
+variant = "cher"
+total_steps = 240
+steps_per_iter = 40
+random_steps = 80
+batch_size = 8
+buffer_size = 400
+actor_hidden = [8]
+critic_hidden = [8]
+"""
+"""CHER with (8,) networks, 240 env steps: format ``env``, ``seeds`` and extra ``env_options``
+lines."""

@@ -5,29 +5,13 @@ import json
 
 import numpy as np
 import pytest
-from experiment_files import TINY_PPO_RING
+from experiment_files import TINY_CHER, TINY_PPO_RING
 
 from trafjax import evaluate, train
 
 PPO_RING = TINY_PPO_RING.format(total_steps=640)
 
-CHER_RING = """
-algorithm = "hierarchy"
-env = "ring-hrl-v0"
-seeds = 2
-[env_options]
-warmup_steps = 20
-horizon = 60
-[config]
-variant = "cher"
-total_steps = 240
-steps_per_iter = 40
-random_steps = 80
-batch_size = 8
-buffer_size = 400
-actor_hidden = [8]
-critic_hidden = [8]
-"""
+CHER_RING = TINY_CHER.format(env="ring-hrl-v0", seeds=2, env_options="")
 
 
 def trained(tmp_path, text: str, name: str):

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from experiment_files import TINY_PPO_RING
+from experiment_files import TINY_CHER, TINY_PPO_RING
 
 from trafjax import experiments, runner, train
 from trafjax.checkpoint import Checkpointer
@@ -73,24 +73,7 @@ def test_cli_run_folder(tiny, tmp_path, capsys):
     assert all(np.isfinite(r) for r in summary["final_eval_return"])
 
 
-HIERARCHY_HIGHWAY = """
-algorithm = "hierarchy"
-env = "highway-hrl-v0"
-seeds = 1
-[env_options]
-warmup_steps = 20
-horizon = 60
-num_slots = 40
-[config]
-variant = "cher"
-total_steps = 240
-steps_per_iter = 40
-random_steps = 80
-batch_size = 8
-buffer_size = 400
-actor_hidden = [8]
-critic_hidden = [8]
-"""
+HIERARCHY_HIGHWAY = TINY_CHER.format(env="highway-hrl-v0", seeds=1, env_options="num_slots = 40")
 
 
 def test_cli_hierarchy_run_folder_on_an_open_road(tmp_path, capsys):

@@ -5,8 +5,7 @@ Each writer fills a temporary file in the same folder and renames it over the ta
 leaves a truncated ``config.json``, ``summary.json``, ``metrics.json`` or figure behind.
 
     write_text_atomic(run_dir / "summary.json", json.dumps(summary))
-    with atomic_path(run_dir / "timespace.png") as tmp:
-        fig.savefig(tmp)
+    save_figure(fig, run_dir / "timespace.png")
 """
 
 from __future__ import annotations
@@ -43,3 +42,12 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def save_figure(fig, path: str | Path) -> None:
+    """Write a matplotlib figure to ``path`` atomically (format from its suffix) and close it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)

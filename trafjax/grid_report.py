@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from trafjax import runfolder
-from trafjax.fileio import atomic_path, write_text_atomic
+from trafjax.fileio import save_figure, write_text_atomic
 from trafjax.grid_plan import Cell, Spec, label
 
 GRID_FILES = ("grid.json", "grid.csv", "grid.md", "grid.png")
@@ -144,9 +144,7 @@ def figure(path: Path, spec: Spec, table: list[dict], out: Path) -> None:
                 runfolder.learning_curve(out / r["cell"], ax=ax, label=r["cell"])
     ax.set_title(f"{spec.experiment['name']}: {spec.experiment['seeds']} seeds per cell")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def write_report(out: Path, spec: Spec, cells: list[Cell], groups: list[list[Cell]],

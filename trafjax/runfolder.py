@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from trafjax.fileio import atomic_path
+from trafjax.fileio import save_figure
 from trafjax.guards import non_finite
 
 if TYPE_CHECKING:
@@ -246,9 +246,9 @@ def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None,
     ax.legend()
     if own:
         fig.tight_layout()
-        if path is not None:
-            with atomic_path(path) as tmp:
-                fig.savefig(tmp)
-        plt.close(fig)
+        if path is None:
+            plt.close(fig)
+        else:
+            save_figure(fig, path)
     return ax
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from trafjax.fileio import atomic_path
+from trafjax.fileio import save_figure
 
 
 def time_space_diagram(time, position, speed, active, *, ring_length=None, title=None,
@@ -40,9 +40,7 @@ def time_space_diagram(time, position, speed, active, *, ring_length=None, title
     fig.colorbar(sc, ax=ax, label="speed (m/s)")
     if path is not None:
         fig.tight_layout()
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp)
-        plt.close(fig)
+        save_figure(fig, path)
     return fig
 
 
@@ -63,7 +61,5 @@ def speed_plot(time, speed, active, *, highlight=None, title=None, path=None):
         ax.set_title(title)
     fig.tight_layout()
     if path is not None:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp)
-        plt.close(fig)
+        save_figure(fig, path)
     return fig
