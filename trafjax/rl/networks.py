@@ -51,18 +51,24 @@ def orthogonal(scale: float = 1.0):
 
 
 class MLP(nn.Module):
-    """Hidden layers of ``hidden`` units with ``activation``, then a linear layer of ``out``."""
+    """Hidden layers of ``hidden`` units with ``activation``, then a linear layer of ``out``.
+
+    ``dropout_rate`` > 0 drops hidden units (after each activation) when called with
+    ``deterministic=False``, which needs a ``"dropout"`` rng (``apply(..., rngs=...)``)."""
 
     hidden: Sequence[int]
     out: int
     activation: Activation = "tanh"
     out_scale: float = 1.0  # orthogonal init gain of the last layer
+    dropout_rate: float = 0.0
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, deterministic: bool = True):
         act = ACTIVATIONS[self.activation]
         for h in self.hidden:
             x = act(nn.Dense(h, kernel_init=orthogonal(np.sqrt(2)))(x))
+            if self.dropout_rate > 0.0:
+                x = nn.Dropout(self.dropout_rate, deterministic=deterministic)(x)
         return nn.Dense(self.out, kernel_init=orthogonal(self.out_scale))(x)
 
 
