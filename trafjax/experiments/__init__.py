@@ -35,6 +35,7 @@ ALGORITHMS = {
     "es": ("trafjax.rl.es", "ESConfig"),
     "ars": ("trafjax.rl.ars", "ARSConfig"),
     "hierarchy": ("trafjax.hrl.hierarchy", "HierarchyConfig"),
+    "imitation": ("trafjax.imitation.dagger", "ImitationConfig"),
 }
 """Algorithm name -> (module with ``make_train``, its config dataclass)."""
 
