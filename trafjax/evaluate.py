@@ -3,6 +3,10 @@ policies of a run folder against the human baseline.
 
     python -m trafjax.evaluate --env ring-v0 --controller follower_stopper --lengths 220:270:10
     python -m trafjax.evaluate --run runs/cher_ring --json [--lengths 220,260] [--seeds 3]
+    python -m trafjax.evaluate --scenario platoon --trajectory DIR --controller expert --json
+
+``--scenario platoon`` evaluates the human baseline, the Ch. 6 expert or a trained run folder on
+any I-24 drive folder (Table 6.4's columns; see ``trafjax.evaluate_ch6``).
 
 ``--run DIR`` works on every run folder of a traffic env, flat or hierarchical: for each training
 seed, ``--seeds`` episodes of its deterministic policy and the same episodes (same keys, same
@@ -284,7 +288,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m trafjax.evaluate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="ring-v0", help=f"one of: {', '.join(registered())}")
-    p.add_argument("--controller", choices=CONTROLLERS, default="human")
+    p.add_argument("--controller", default="human",
+                   help=f"ring: one of {', '.join(CONTROLLERS)}; --scenario platoon: human, "
+                        "expert or a run folder trained on platoon-imitation-v0")
+    p.add_argument("--scenario", choices=("platoon",), default=None,
+                   help="platoon: Table 6.4's columns on the drive --trajectory (Ch. 6)")
+    p.add_argument("--trajectory", type=Path, default=None,
+                   help="--scenario platoon: a drive folder (trajectory.csv, speed.csv, "
+                        "segments.json) or a shipped I-24 drive's name")
     p.add_argument("--run", type=Path, default=None,
                    help="a training run folder (any traffic env): each training seed's policy "
                         "against the same episodes with the AVs driving as humans")
@@ -307,6 +318,11 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     compile_cache.enable()
+    if args.scenario is not None:
+        return evaluate_scenario(parser, args)
+    if args.controller not in CONTROLLERS:
+        parser.error(f"argument --controller: invalid choice: {args.controller!r} (choose from "
+                     f"{', '.join(CONTROLLERS)})")
     if args.env != "ring-v0" and args.run is None:
         parser.error(f"--env {args.env!r}: only ring-v0 is evaluated by length")
     if args.seeds < 1:
@@ -344,6 +360,27 @@ def main(argv=None) -> int:
         print(f"{r['length']:>6} {r['mean_speed']:>8.3f} {r['uniform_flow_speed']:>8.3f} "
               f"{r['mean_speed'] / r['uniform_flow_speed']:>6.3f} {r['mpg']:>7.2f} "
               f"{r['mean_abs_accel']:>7.3f} {r['collisions']:>5}")
+    return 0
+
+
+def evaluate_scenario(parser, args) -> int:
+    """``--scenario platoon``: Table 6.4's columns of one controller on one drive
+    (``trafjax.evaluate_ch6``); a missing or malformed drive is one line, exit status 2."""
+    from trafjax import evaluate_ch6
+
+    try:
+        if args.trajectory is None:
+            raise ValueError("--scenario platoon needs --trajectory DIR (a drive folder)")
+        row = evaluate_ch6.evaluate_drive(args.trajectory, args.controller, args.seed)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(row))
+        return 0
+    print(f"{row['controller']} on {row['drive']} ({row['steps']} steps): distance travelled "
+          f"{row['distance_km']:.2f} km, MPG AVs {row['mpg_av']:.2f}, MPG all "
+          f"{row['mpg_all']:.2f}, collisions {row['collisions']}")
     return 0
 
 

@@ -68,6 +68,7 @@ class ImitationState:
     command: jnp.ndarray  # (N,) m/s^2, the last acceleration the AV controller asked for
     segment_speed: jnp.ndarray  # (S,) m/s, the segment speeds the expert reads now
     t: jnp.ndarray  # () int, control steps so far
+    drawn: jnp.ndarray  # () a scenario constant drawn at reset (the bottleneck's T, s; else 0)
 
 
 def local_frame(traffic: TrafficState) -> jnp.ndarray:
@@ -85,7 +86,7 @@ class ImitationEnv(Env):
     """Base of the Ch. 6 envs. Subclasses (frozen dataclasses) give ``controller``,
     ``expert``, ``temporal``, ``max_av``, ``horizon`` and: ``rows(state, params)`` -> (slots
     (max_av,), valid (max_av,)), ``segment_profile(state, params)`` -> (positions, speeds),
-    ``advance(key, traffic, av_accel, controlled, params)``, ``zone(traffic, params)`` (the
+    ``advance(key, state, av_accel, controlled, params)`` -> traffic, ``zone(traffic, params)`` (the
     vehicles evaluated, (N,) bool) and ``obs_params(params)`` / ``sim_params(params)``."""
 
     controller: Controller
@@ -108,16 +109,16 @@ class ImitationEnv(Env):
         """(max_av,) bool: the rows that are AVs under control now."""
         return self.rows(state, params)[1]
 
-    def start(self, traffic: TrafficState, segment_speed) -> ImitationState:
+    def initial_state(self, traffic: TrafficState, segment_speed, drawn=0.0) -> ImitationState:
         frames = jnp.broadcast_to(local_frame(traffic), (HISTORY_STEPS,) + traffic.gap.shape
                                   + (NUM_FEATURES,))
         return ImitationState(traffic=traffic, history=frames,
                               command=jnp.zeros_like(traffic.speed), segment_speed=segment_speed,
-                              t=jnp.zeros((), jnp.int32))
+                              t=jnp.zeros((), jnp.int32), drawn=jnp.asarray(drawn, jnp.float32))
 
     def past(self, state: ImitationState, lag) -> jnp.ndarray:
         """(N, 3) frame of ``lag`` (< HISTORY_STEPS) steps ago; before the episode had that many
-        steps, the first frame (``start`` fills the whole history with it)."""
+        steps, the first frame (``initial_state`` fills the whole history with it)."""
         return state.history[(state.t - lag) % HISTORY_STEPS]
 
     def observe(self, params, state: ImitationState) -> jnp.ndarray:
@@ -175,7 +176,8 @@ class ImitationEnv(Env):
 
     def step(self, key, state: ImitationState, action, params):
         av_accel, controlled, bad = self.av_command(params, state, action)
-        traffic = self.advance(key, state.traffic, av_accel, controlled, params)
+        before = state.traffic
+        traffic = self.advance(key, state, av_accel, controlled, params)
         t = state.t + 1
         history = state.history.at[t % HISTORY_STEPS].set(local_frame(traffic))
         state = state.replace(traffic=traffic, history=history, t=t,
@@ -188,7 +190,7 @@ class ImitationEnv(Env):
                                       jnp.where(terminated, 0.0, reward))
         info = {"miles": miles, "gallons": gallons, "av_mask": self.agent_mask(state, params),
                 "collisions": traffic.num_collisions, "numerically_invalid": traffic.invalid,
-                "invalid_actions": bad, **self.extra_info(state, params)}
+                "invalid_actions": bad, **self.extra_info(before, traffic, params)}
         truncated = (t >= self.horizon) & ~terminated
         return obs, state, reward, terminated, truncated, info
 
@@ -204,7 +206,8 @@ class ImitationEnv(Env):
     def refresh_segments(self, state: ImitationState, params) -> jnp.ndarray:
         return state.segment_speed
 
-    def extra_info(self, state: ImitationState, params) -> dict:
+    def extra_info(self, before: TrafficState, after: TrafficState, params) -> dict:
+        """Entries a subclass adds to ``info`` from the traffic before and after a step."""
         return {}
 
 

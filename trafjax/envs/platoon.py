@@ -129,7 +129,7 @@ class PlatoonImitationEnv(ImitationEnv):
         traffic = self.scenario.init(params.sim)
         is_av = jnp.zeros(self.num_vehicles, bool).at[self.av_slots].set(True)
         traffic = traffic.replace(kind=jnp.where(is_av, AV, HUMAN).astype(jnp.int32))
-        state = self.start(traffic, profile_at(params.segment_times, params.segment_table, 0.0))
+        state = self.initial_state(traffic, profile_at(params.segment_times, params.segment_table, 0.0))
         return self.observe(params, state), state
 
     def rows(self, state, params):
@@ -141,8 +141,9 @@ class PlatoonImitationEnv(ImitationEnv):
     def refresh_segments(self, state, params):
         return profile_at(params.segment_times, params.segment_table, state.traffic.time)
 
-    def advance(self, key, traffic, av_accel, controlled, params):
-        return step_controlled(self.scenario.sim, params.sim, traffic, key, av_accel, controlled)
+    def advance(self, key, state, av_accel, controlled, params):
+        return step_controlled(self.scenario.sim, params.sim, state.traffic, key, av_accel,
+                               controlled)
 
     def zone(self, traffic, params):
         return traffic.active

@@ -6,7 +6,9 @@ import dataclasses
 from collections.abc import Callable
 
 from trafjax.envs.base import Env
+from trafjax.envs.bottleneck import BottleneckImitationEnv
 from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
+from trafjax.envs.platoon import PlatoonImitationEnv
 from trafjax.envs.ring import RingEnv
 from trafjax.validation import ValidationError
 
@@ -31,6 +33,8 @@ REGISTRY: dict[str, Callable[..., Env]] = {
     "ring-v0": RingEnv,
     "ring-hrl-v0": RingHRLEnv,
     "highway-hrl-v0": HighwayHRLEnv,
+    "platoon-imitation-v0": PlatoonImitationEnv,
+    "bottleneck-imitation-v0": BottleneckImitationEnv,
     "ant-maze-v0": _ant("AntMazeEnv"),
     "ant-four-rooms-v0": _ant("AntFourRoomsEnv"),
     "ant-gather-v0": _ant("AntGatherEnv"),

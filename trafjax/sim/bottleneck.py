@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from trafjax.sim import models, scenarios
@@ -63,7 +64,8 @@ def bottleneck_single(
         num_slots, length, limits=((0.0, 1e3),), inflow_rate=inflow_rate,
         inflow_speed=inflow_speed, av_fraction=av_fraction, dt=dt, noise=noise, human=human,
         av_controller="external")
-    gap = float(scenarios.equilibrium_gap(models.idm_accel, sim.human, jnp.float32(inflow_speed)))
+    h = models.IDMParams(**human)  # IDM's equilibrium gap, (s0 + v T) / sqrt(1 - (v/v0)^delta)
+    gap = (h.s0 + inflow_speed * h.T) / np.sqrt(1.0 - (inflow_speed / h.v0) ** h.delta)
     num_initial = min(int(length / (gap + scenarios.VEHICLE_LENGTH)), num_slots)
     scenario = scenario.replace(num_initial=num_initial,
                                 num_av=int(num_initial * av_fraction))
