@@ -30,6 +30,7 @@ from trafjax.validation import (
 Topology = Literal["ring", "open", "platoon"]
 MAX_LENGTH = 50_000.0  # m: float32 positions keep 4 mm resolution up to here
 MAX_INFLOW = 20_000.0  # veh/h per lane; road capacity is about 2000-2500
+MAX_LANES = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +41,10 @@ class Network:
     - ``open``: a single-lane road [0, length] with an inflow at 0 and a free exit at ``length``.
     - ``platoon``: an unbounded single-lane road whose front vehicle (slot N-1) follows a virtual
       leader replaying ``RoadParams.leader_*``.
+
+    Rings and open roads may have ``num_lanes`` > 1 (lane 0 the rightmost; where each lane begins
+    and ends is ``RoadParams.lane_start`` / ``lane_end``, see ``trafjax.sim.lanes``). Single-lane
+    slots stay in road order; multi-lane leaders come from a sort (``trafjax.sim.neighbours``).
     """
 
     topology: Topology
@@ -51,8 +56,10 @@ class Network:
             raise fail("topology", self.topology, "ring, open or platoon")
         if not (isinstance(self.num_slots, int) and self.num_slots >= 1):
             raise fail("num_slots", self.num_slots, "an integer >= 1 (vehicle slots)")
-        if self.num_lanes != 1:
-            raise NotImplementedError("multi-lane networks are not implemented yet")
+        if not (isinstance(self.num_lanes, int) and 1 <= self.num_lanes <= MAX_LANES):
+            raise fail("num_lanes", self.num_lanes, f"an integer in [1, {MAX_LANES}]")
+        if self.topology == "platoon" and self.num_lanes != 1:
+            raise fail("num_lanes", self.num_lanes, "1 on a platoon (a single-lane road)")
 
 
 @struct.dataclass
@@ -71,6 +78,8 @@ class RoadParams(Validated):
     leader_position: jnp.ndarray = checked(lambda: jnp.zeros(1), FINITE, "m")  # (M,)
     leader_speed: jnp.ndarray = checked(lambda: jnp.zeros(1), NON_NEGATIVE, "m/s")  # (M,)
     leader_length: float = checked(5.0, NON_NEGATIVE, "m")
+    lane_start: jnp.ndarray = checked(lambda: jnp.zeros(1), NON_NEGATIVE, "m")  # (L,) per lane
+    lane_end: jnp.ndarray = checked(lambda: jnp.full(1, MAX_LENGTH), POSITIVE, "m")  # (L,)
 
     def check(self):
         if self.limit_starts.shape != self.limit_speeds.shape:
@@ -83,6 +92,12 @@ class RoadParams(Validated):
                                   "the same length")
         if np.any(np.diff(np.asarray(self.leader_time)) <= 0):
             raise fail("leader_time", self.leader_time, "increasing")
+        if self.lane_start.shape != self.lane_end.shape:
+            raise fail("lane_end", self.lane_end,
+                       f"one end per lane start ({self.lane_start.shape[-1]})")
+        if np.any(np.asarray(self.lane_end) <= np.asarray(self.lane_start)):
+            raise fail("lane_end", self.lane_end, "after each lane's start (a lane that ends "
+                       "before it begins)")
 
 
 def speed_limit_ahead(road: RoadParams, x, decel):

@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from trafjax.sim import models
-from trafjax.sim.network import Network, RoadParams, virtual_leader
+from trafjax.sim.lane_change import LaneChangeParams, LaneMemory
+from trafjax.sim.network import MAX_LENGTH, Network, RoadParams, virtual_leader
 from trafjax.sim.state import AV, HUMAN, PIState, TrafficState
 from trafjax.sim.step import SimParams, Simulator, update_leaders
 from trafjax.validation import ValidationError, fail, is_traced, validate
@@ -29,12 +30,16 @@ class Scenario:
     """Static description of a scenario: the simulator and the initial layout.
 
     ``num_initial`` vehicles are present at t = 0 (all slots on a ring or a platoon), ``num_av`` of
-    them AVs, spread evenly over the slots.
+    them AVs, spread evenly over the slots. On a multi-lane network slot i starts in lane
+    i mod L, and only humans change lanes unless ``av_lane_changes``. ``v0_factors`` makes the
+    drivers differ: slot i's desired speed is ``v0 * v0_factors[i mod len]`` (empty: all alike).
     """
 
     sim: Simulator
     num_initial: int
     num_av: int = 0
+    av_lane_changes: bool = False
+    v0_factors: tuple[float, ...] = ()
 
     def __post_init__(self):
         n = self.sim.network.num_slots
@@ -46,6 +51,8 @@ class Scenario:
         if self.sim.network.topology in ("ring", "platoon") and self.num_initial != n:
             raise ValidationError("rings and platoons keep every slot active: "
                                   "num_initial = num_slots")
+        if not all(np.isfinite(f) and 0.0 < f <= 10.0 for f in self.v0_factors):
+            raise fail("v0_factors", list(self.v0_factors), "numbers in (0, 10]")
 
     def check_params(self, params: SimParams) -> None:
         """Refuse ``params`` this scenario cannot run (``ValidationError``, one line): any field
@@ -57,12 +64,14 @@ class Scenario:
             raise ValidationError(f"human parameters are {type(params.human).__name__}, but the "
                                   f"human model {self.sim.human_model!r} needs {expected.__name__}")
         topology = self.sim.network.topology
-        if topology == "ring":
+        if topology == "ring" and self.sim.network.num_lanes == 1:
             check_ring_fits(self.num_slots, params.road.length, "road.length")
-        if topology == "open" and self.num_initial:
+        if topology == "open" and self.num_initial and self.sim.network.num_lanes == 1:
             check_ring_fits(self.num_initial, params.road.length, "road.length")
         if topology == "platoon" and params.road.leader_time.shape[-1] < 2:
             raise ValidationError("the replayed leader trajectory needs at least two samples")
+        if self.sim.network.num_lanes > 1:
+            check_lanes(self, params)
 
     @property
     def num_slots(self) -> int:
@@ -104,15 +113,19 @@ class Scenario:
             position = x_lead - road.leader_length - (n - 1 - slot) * (gap + VEHICLE_LENGTH) - gap
             speed = jnp.full(n, v_lead)
         kind = jnp.where(jnp.asarray(self.av_mask()), AV, HUMAN).astype(jnp.int32)
+        num_lanes = self.sim.network.num_lanes
+        memory = None
+        if num_lanes > 1:
+            memory = LaneMemory.create((kind == HUMAN) | self.av_lane_changes)
         state = TrafficState(
             position=position.astype(jnp.float32),
             speed=speed.astype(jnp.float32),
             accel=jnp.zeros(n),
-            lane=jnp.zeros(n, jnp.int32),
+            lane=jnp.arange(n, dtype=jnp.int32) % num_lanes,
             active=present,
             kind=kind,
             length=jnp.full(n, VEHICLE_LENGTH, jnp.float32),
-            driver=jax.tree.map(lambda p: jnp.full(n, p, jnp.float32), params.human),
+            driver=self.drivers(params),
             leader=jnp.zeros(n, jnp.int32),
             gap=jnp.zeros(n),
             leader_speed=jnp.zeros(n),
@@ -125,9 +138,20 @@ class Scenario:
             num_exited=jnp.zeros((), jnp.int32),
             inflow_credit=jnp.zeros((), jnp.float32),
             insert_slot=jnp.asarray((n - self.num_initial - 1) % n, jnp.int32),
+            lane_memory=memory,
         )
         return update_leaders(self.sim.network, road, state)
 
+
+    def drivers(self, params: SimParams):
+        """Per-slot human-model parameters (each field (N,)): ``params.human``, with the desired
+        speeds scaled by ``v0_factors``."""
+        n = self.num_slots
+        driver = jax.tree.map(lambda p: jnp.full(n, p, jnp.float32), params.human)
+        if not self.v0_factors:
+            return driver
+        factors = np.resize(np.asarray(self.v0_factors, np.float32), n)
+        return driver.replace(v0=driver.v0 * jnp.asarray(factors))
 
     def warm_start(self, params: SimParams, key, steps: int) -> TrafficState:
         """``init`` then ``steps`` steps with every AV driving as a human (one compiled scan),
@@ -148,6 +172,25 @@ def check_ring_fits(num_vehicles: int, length, name: str) -> None:
     if not np.all(np.asarray(length) > num_vehicles * VEHICLE_LENGTH):
         raise fail(name, length, f"> {num_vehicles} vehicles x {VEHICLE_LENGTH:g} m = "
                    f"{num_vehicles * VEHICLE_LENGTH:g} m (the vehicles must fit on the road)")
+
+
+def check_lanes(scenario: Scenario, params: SimParams) -> None:
+    """Refuse what a multi-lane scenario cannot run: lane extents of another lane count, an
+    inflow (per-lane inflows are not built yet), vehicles that do not fit in their lanes."""
+    network, road = scenario.sim.network, params.road
+    if road.lane_start.shape[-1] != network.num_lanes:
+        raise fail("road.lane_start", road.lane_start,
+                   f"one start per lane ({network.num_lanes} lanes)")
+    if network.topology == "open" and float(np.max(road.inflow_rate)) > 0:
+        raise fail("road.inflow_rate", road.inflow_rate,
+                   "0 on a multi-lane road (per-lane inflows are not built yet)")
+    per_lane = -(-scenario.num_initial // network.num_lanes)
+    check_ring_fits(per_lane, road.length, "road.length")
+    spans = (np.all(np.asarray(road.lane_start) <= 0.0)
+             and np.all(np.asarray(road.lane_end) >= road.length))
+    if network.topology == "open" and scenario.num_initial and not spans:
+        raise ValidationError("initial vehicles on a multi-lane open road need every lane to "
+                              "span the whole road (place them with state.replace otherwise)")
 
 
 def equilibrium_gap(accel_fn, params, v, dt=0.1, iters: int = 60, max_gap: float = 1e3):
@@ -199,6 +242,43 @@ def ring(
         noise=noise,
     )
     return checked(Scenario(sim, num_initial=num_vehicles, num_av=num_av), params)
+
+
+def multilane_ring(
+    num_vehicles: int = 66,
+    num_lanes: int = 3,
+    length: float = 1000.0,
+    num_av: int = 0,
+    *,
+    dt: float = 0.1,
+    noise: float = 0.2,
+    human_model: str = "idm",
+    human: dict | None = None,
+    lane_change: dict | None = None,
+    av_lane_changes: bool = False,
+    v0_factors: tuple[float, ...] = (1.0, 1.0, 1.0, 0.7),
+    **sim_options,
+) -> tuple[Scenario, SimParams]:
+    """A ring of ``num_lanes`` lanes and circumference ``length`` (m): slot i starts in lane
+    i mod ``num_lanes``, all evenly spaced at rest (so each lane holds ``num_vehicles /
+    num_lanes`` vehicles at the same spacing). Humans drive the human model and change lanes by
+    MOBIL (``lane_change`` overrides ``LaneChangeParams`` fields); every fourth driver wants 70%
+    of the others' desired speed (``v0_factors``), which is what makes the others change lanes.
+    """
+    sim_options.setdefault("av_controller", "external" if num_av else "human")
+    network = Network("ring", num_vehicles, num_lanes=num_lanes)
+    sim = Simulator(network, human_model=human_model, **sim_options)
+    params = SimParams(
+        dt=dt,
+        road=RoadParams(length=length, lane_start=jnp.zeros(num_lanes),
+                        lane_end=jnp.full(num_lanes, MAX_LENGTH)),
+        human=default_human(human_model, **(human or {})),
+        noise=noise,
+        lane_change=LaneChangeParams(**(lane_change or {})),
+    )
+    scenario = Scenario(sim, num_initial=num_vehicles, num_av=num_av,
+                        av_lane_changes=av_lane_changes, v0_factors=tuple(v0_factors))
+    return checked(scenario, params)
 
 
 def open_road(

@@ -61,6 +61,8 @@ class TrafficState:
     num_exited: jnp.ndarray  # () int32, vehicles that left at the outflow
     inflow_credit: jnp.ndarray  # () float, vehicles owed by the inflow process
     insert_slot: jnp.ndarray  # () int32, the slot the next inflow vehicle takes
+    lane_memory: Any = None  # multi-lane networks: lane_change.LaneMemory (permission, last
+    # change, count); None on single-lane networks
 
     @property
     def num_slots(self) -> int:

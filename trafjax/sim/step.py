@@ -1,4 +1,5 @@
-"""One simulation step: accelerations -> failsafe -> integrate -> boundaries -> leaders.
+"""One simulation step: accelerations -> failsafe -> integrate -> boundaries -> lane changes
+(multi-lane networks) -> leaders.
 
 ``Simulator`` is a frozen (static) description of which models run; ``SimParams`` holds every
 number and is traced. ``Simulator.step`` is a pure function of (params, state, key, av_accel) and is
@@ -15,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from trafjax.sim import models
+from trafjax.sim import lane_change, models, neighbours
 from trafjax.sim.network import Network, RoadParams, find_leaders, speed_limit_ahead
 from trafjax.sim.state import AV, HUMAN, TrafficState
 from trafjax.validation import NON_NEGATIVE, POSITIVE, Range, Validated, checked, fail
@@ -44,6 +45,9 @@ class SimParams(Validated):
         default_factory=models.FollowerStopperParams
     )
     pi: models.PISaturationParams = struct.field(default_factory=models.PISaturationParams)
+    lane_change: lane_change.LaneChangeParams = struct.field(
+        default_factory=lane_change.LaneChangeParams
+    )
 
     def check(self):
         if not self.av_accel_max > self.av_accel_min:
@@ -70,6 +74,8 @@ class Simulator:
       it keeps noisy drivers with long steps (dt up to ``MAX_DT``) or extreme parameters from
       overlapping, so a collision can only come from an AV (or a failsafe turned off).
     - ``pi_history_steps``: length of the PI controller's speed memory (38 s / dt in Flow).
+    - ``lane_changes``: on multi-lane networks, let the vehicles change lanes
+      (``lane_change.change_lanes``: MOBIL, mandatory changes at lane ends) after each move.
     """
 
     network: Network
@@ -79,6 +85,7 @@ class Simulator:
     av_failsafe: bool = True
     human_failsafe: bool = True
     pi_history_steps: int = 380
+    lane_changes: bool = True
 
     def __post_init__(self):
         if self.human_model not in models.HUMAN_MODELS:
@@ -143,6 +150,8 @@ class Simulator:
         accel = jnp.where(state.active, accel, 0.0)
         state = integrate(state.replace(pi=pi), accel, params.dt)
         state = apply_boundaries(self.network, params, state)
+        if self.network.num_lanes > 1 and self.lane_changes:
+            state = lane_change.change_lanes(self.accel_fn, self.network, params, state)
         return update_leaders(self.network, params.road, state)
 
 
@@ -218,7 +227,10 @@ def apply_inflow(params: SimParams, state: TrafficState) -> TrafficState:
 def update_leaders(network: Network, road: RoadParams, state: TrafficState) -> TrafficState:
     """Recompute leaders and gaps, flag collisions (an active vehicle with a negative gap) and a
     numerically invalid state (an active vehicle whose position or speed is not finite)."""
-    leader, gap, leader_speed = find_leaders(network, road, state)
+    if network.num_lanes == 1:
+        leader, gap, leader_speed = find_leaders(network, road, state)
+    else:
+        leader, gap, leader_speed = neighbours.find_leaders(network, road, state)
     collided = state.active & (gap < 0.0)
     finite = jnp.isfinite(state.position) & jnp.isfinite(state.speed)
     return state.replace(

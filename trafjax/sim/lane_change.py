@@ -1,0 +1,183 @@
+"""Lane changes as pure functions: MOBIL, mandatory changes where a lane ends, conflicts.
+
+Discretionary changes follow MOBIL (Kesting, Treiber and Helbing 2007, "General lane-changing
+model MOBIL for car-following models"). A vehicle c considers the lane to its left and to its
+right; with n its new follower there and o its old follower, and accelerations a (now) and a~
+(after the change) from the human car-following model without noise:
+
+    safety:    a~_n >= -b_safe                      (and positive gaps, see ``change_lanes``)
+    incentive: a~_c - a_c + p (a~_n - a_n + a~_o - a_o) > a_th + bias   (left)
+                                                       > a_th - bias   (right)
+
+Defaults are highway-env's (p 0, a_th 0.2 m/s^2, b_safe 2 m/s^2, one decision per vehicle per
+second, staggered; no keep-right term); the MOBIL paper uses p 0 to 0.5, a_th 0.1 to 0.2 m/s^2,
+b_safe 4 m/s^2 and a keep-right bias a_bias of 0.2 to 0.3 m/s^2. A change is instantaneous.
+
+Mandatory changes: a vehicle whose lane ends within ``mandatory_distance`` of it adds an urgency
+``mandatory_gain (1 - d / mandatory_distance)`` to the incentive of moving towards a lane that
+runs further, and may not move to a lane that ends sooner. The lane's end is a stopped leader,
+so a vehicle that finds no safe gap slows and waits there.
+
+Conflicts: two vehicles that pick the same gap (same target lane, same leader there) in one step
+would end up side by side; only the one with the larger incentive (ties: the higher slot) goes.
+Per-vehicle permission (``LaneMemory.allowed``: the Ch. 5 AVs keep their lane) and a minimum
+time between two changes of one vehicle complete the rule.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from trafjax.sim import lanes, models
+from trafjax.sim.neighbours import Neighbours, find_neighbours
+from trafjax.sim.network import Network, speed_limit_ahead
+from trafjax.sim.state import NO_LEADER, TrafficState
+from trafjax.validation import FRACTION, NON_NEGATIVE, POSITIVE, Validated, checked
+
+GOLDEN = 0.6180339887  # decision phases of slot i: frac(i * GOLDEN), evenly spread, no pattern
+NEVER = -1e9  # s, the last-change time of a vehicle that has not changed lanes
+
+
+@struct.dataclass
+class LaneChangeParams(Validated):
+    """Traced lane-change constants (defaults: highway-env's MOBIL; see the module docstring)."""
+
+    politeness: float = checked(0.0, FRACTION)  # p
+    threshold: float = checked(0.2, NON_NEGATIVE, "m/s^2")  # a_th
+    safe_braking: float = checked(2.0, POSITIVE, "m/s^2")  # b_safe imposed on the new follower
+    keep_right_bias: float = checked(0.0, NON_NEGATIVE, "m/s^2")  # a_bias, 0 = symmetric
+    decision_period: float = checked(1.0, POSITIVE, "s")  # one decision per vehicle per period
+    min_interval: float = checked(2.0, NON_NEGATIVE, "s")  # between two changes of one vehicle
+    mandatory_distance: float = checked(200.0, POSITIVE, "m")  # lane end: urgency starts here
+    mandatory_gain: float = checked(3.0, NON_NEGATIVE, "m/s^2")  # urgency at the lane end
+
+
+@struct.dataclass
+class LaneMemory:
+    """Per-slot lane-change memory: ``allowed`` (N,) bool, ``last_change`` (N,) s, and
+    ``count`` () int32, the lane changes made so far."""
+
+    allowed: jnp.ndarray
+    last_change: jnp.ndarray
+    count: jnp.ndarray
+
+    @classmethod
+    def create(cls, allowed) -> LaneMemory:
+        allowed = jnp.asarray(allowed, bool)
+        return cls(allowed, jnp.full(allowed.shape, NEVER, jnp.float32),
+                   jnp.zeros((), jnp.int32))
+
+
+def mobil(p: LaneChangeParams, gain_self, gain_new_follower, gain_old_follower,
+          accel_new_follower, direction):
+    """MOBIL for one candidate change (element-wise; accelerations in m/s^2).
+
+    ``gain_*`` are a~ - a of the changer and its new and old followers, ``accel_new_follower`` is
+    a~_n, ``direction`` +1 (left) or -1 (right). Returns (incentive margin (m/s^2), safe): the
+    change is wanted when the margin is > 0 and allowed when ``safe``.
+    """
+    bias = p.keep_right_bias * jnp.sign(direction)
+    margin = (gain_self + p.politeness * (gain_new_follower + gain_old_follower)
+              - p.threshold - bias)
+    return margin, accel_new_follower >= -p.safe_braking
+
+
+def decision_due(p: LaneChangeParams, time, dt, num_slots: int):
+    """(N,) bool: slots whose staggered decision instant falls in (time - dt, time]."""
+    phase = jnp.mod(jnp.arange(num_slots) * GOLDEN, 1.0)
+    return jnp.floor(time / p.decision_period + phase) > jnp.floor(
+        (time - dt) / p.decision_period + phase)
+
+
+def _accel(accel_fn, driver, dt, who, v, v_lead, gap):
+    """Noise-free model acceleration of the vehicles in slots ``who`` (``NO_LEADER``: 0)."""
+    d = jax.tree.map(lambda f: f[who], driver)
+    return jnp.where(who != NO_LEADER, accel_fn(d, v, v_lead, gap, dt), 0.0)
+
+
+def _candidate(accel_fn, driver, network, params, state, nb: Neighbours, row: int, base):
+    """Incentive margin and feasibility of moving to the lane of ``Neighbours`` row ``row``."""
+    road, dt, lc = params.road, params.dt, params.lane_change
+    direction = row - 1
+    x, v, me = state.position, state.speed, jnp.arange(state.num_slots)
+    target = state.lane + direction
+    a_self, a_old_gain, own_end = base
+    lead_gap, v_lead = nb.leader_gap[row], nb.leader_speed[row]
+    if network.topology == "open":
+        lead_gap, v_lead = lanes.lane_end_obstacle(road, target, x, lead_gap, v_lead)
+    a_self_new = _accel(accel_fn, driver, dt, me, v, v_lead, lead_gap)
+    n, n_gap, v_n = nb.follower[row], nb.follower_gap[row], nb.follower_speed[row]
+    n_lead_gap = n_gap + state.length + nb.leader_gap[row]  # n's gap to its leader today
+    a_n = _accel(accel_fn, driver, dt, n, v_n, nb.leader_speed[row], n_lead_gap)
+    a_n_new = _accel(accel_fn, driver, dt, n, v_n, v, n_gap)
+    margin, safe = mobil(lc, a_self_new - a_self, a_n_new - a_n, a_old_gain, a_n_new, direction)
+    safe &= (lead_gap > 0.0) & (n_gap > 0.0)  # and neither can be forced into an overlap:
+    safe &= v <= models.safe_velocity(v, v_lead, lead_gap, dt)
+    safe &= (n == NO_LEADER) | (v_n <= models.safe_velocity(v_n, v, n_gap, dt))
+    exists = (target >= 0) & (target < network.num_lanes)
+    if network.topology == "open":
+        exists &= lanes.lane_open_at(road, target, x, x - state.length)
+        target_end = lanes.distance_to_end(road, target, x)
+        urgent = own_end < lc.mandatory_distance
+        better = target_end > own_end
+        urgency = lc.mandatory_gain * jnp.clip(1.0 - own_end / lc.mandatory_distance, 0.0, 1.0)
+        margin = margin + jnp.where(better, urgency, 0.0)
+        exists &= jnp.where(urgent, better, target_end >= lc.mandatory_distance)
+    return margin, safe & exists
+
+
+def change_lanes(accel_fn, network: Network, params, state: TrafficState) -> TrafficState:
+    """Make this step's lane changes (``params``: ``SimParams``; ``accel_fn``: the human model).
+
+    Due vehicles (``decision_due``) that are allowed and whose last change is at least
+    ``min_interval`` old pick the better of their safe, wanted candidates; conflicts over one
+    gap are resolved by incentive. Positions and speeds are unchanged; ``state.lane`` and
+    ``state.lane_memory`` are updated (own-lane leaders are recomputed by the caller).
+    """
+    road, dt, lc, mem = params.road, params.dt, params.lane_change, state.lane_memory
+    n = state.num_slots
+    nb = find_neighbours(network, road, state)
+    v0 = speed_limit_ahead(road, state.position, params.limit_decel)
+    driver = state.driver.replace(v0=jnp.minimum(state.driver.v0, v0))
+    x, v, me = state.position, state.speed, jnp.arange(n)
+    own_gap, own_v = nb.leader_gap[1], nb.leader_speed[1]
+    own_end = lanes.distance_to_end(road, state.lane, x) if network.topology == "open" else (
+        jnp.full(n, jnp.inf))
+    if network.topology == "open":
+        own_gap, own_v = lanes.lane_end_obstacle(road, state.lane, x, own_gap, own_v)
+    a_self = _accel(accel_fn, driver, dt, me, v, own_v, own_gap)
+    o, o_gap, v_o = nb.follower[1], nb.follower_gap[1], nb.follower_speed[1]
+    a_old_gain = (_accel(accel_fn, driver, dt, o, v_o, nb.leader_speed[1],
+                         o_gap + state.length + nb.leader_gap[1])
+                  - _accel(accel_fn, driver, dt, o, v_o, v, o_gap))
+    base = (a_self, a_old_gain, own_end)
+    right, right_ok = _candidate(accel_fn, driver, network, params, state, nb, 0, base)
+    left, left_ok = _candidate(accel_fn, driver, network, params, state, nb, 2, base)
+    eligible = (state.active & mem.allowed & (state.time - mem.last_change >= lc.min_interval)
+                & decision_due(lc, state.time, dt, n))
+    right_ok &= eligible & (right > 0.0)
+    left_ok &= eligible & (left > 0.0)
+    go_left = left_ok & (~right_ok | (left >= right))
+    go = go_left | right_ok
+    row = jnp.where(go_left, 2, 0)
+    margin = jnp.where(go_left, left, right)
+    gap_id = ((state.lane + row - 1) * (n + 1) + jnp.take_along_axis(nb.leader, row[None], 0)[0]
+              + 1)
+    go = go & _wins(gap_id, margin, go, network.num_lanes * (n + 1))
+    lane = jnp.where(go, state.lane + row - 1, state.lane).astype(state.lane.dtype)
+    memory = mem.replace(last_change=jnp.where(go, state.time, mem.last_change),
+                         count=mem.count + jnp.sum(go, dtype=jnp.int32))
+    return state.replace(lane=jax.lax.stop_gradient(lane), lane_memory=memory)
+
+
+def _wins(group, score, member, num_groups: int):
+    """(N,) bool: members with the highest ``score`` of their ``group`` (ties: highest slot)."""
+    slot = jnp.arange(score.shape[0])
+    score = jnp.where(member, score, -jnp.inf)
+    best = jnp.full(num_groups, -jnp.inf).at[group].max(score)
+    top = member & (score >= best[group])
+    first = jnp.full(num_groups, -1).at[group].max(jnp.where(top, slot, -1))
+    return top & (slot == first[group])
+

@@ -1,0 +1,153 @@
+"""Leaders and followers of every vehicle in its own lane and the lanes beside it, by one sort.
+
+Multi-lane slots are in no particular order, so each search starts from a sort of the active
+slots by (lane, position) (``sort_lanes``; free slots go last). In that order a vehicle's leader
+in its own lane is the next entry of the same lane and its follower the previous one (wrapping
+within the lane on a ring); in another lane k its leader is the first entry of lane k ahead of
+it, found by a binary search (``jnp.searchsorted``) in the sorted positions with the other lanes
+masked to -inf / +inf, and its follower the entry before that. Fixed shapes, no loop over
+vehicles: O(N log N) per step for N slots and a small static number of lanes L.
+
+A neighbour at exactly the same position in another lane counts as a follower (its gap is then
+negative: a change beside it is never safe). Where there is none, the slot is ``NO_LEADER``, the
+gap ``FREE_GAP``, the leader's speed the vehicle's own and the follower's 0. Lane ends are not
+applied here (``trafjax.sim.lanes.lane_end_obstacle``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from trafjax.sim.lanes import lane_end_obstacle
+from trafjax.sim.network import Network, RoadParams
+from trafjax.sim.state import FREE_GAP, NO_LEADER, TrafficState
+
+OFFSETS = (-1, 0, 1)
+"""Lane offsets of the ``Neighbours`` rows: the lane to the right, the own lane, the left one."""
+
+
+@struct.dataclass
+class SortedLanes:
+    """Active slots in (lane, position) order: ``order`` (N,) slots, ``rank`` (N,) each slot's
+    place in it, ``lane`` / ``position`` (N,) in that order (free slots carry lane L and go last),
+    ``first`` (L + 1,) the rank where each lane begins (``first[L]`` = active vehicles)."""
+
+    order: jnp.ndarray
+    rank: jnp.ndarray
+    lane: jnp.ndarray
+    position: jnp.ndarray
+    first: jnp.ndarray
+
+
+@struct.dataclass
+class Neighbours:
+    """Per row (``OFFSETS``: right, own, left lane) and slot, arrays (3, N): the leader's and the
+    follower's slot (``NO_LEADER`` if none), bumper-to-bumper gap (m) and speed (m/s)."""
+
+    leader: jnp.ndarray
+    leader_gap: jnp.ndarray
+    leader_speed: jnp.ndarray
+    follower: jnp.ndarray
+    follower_gap: jnp.ndarray
+    follower_speed: jnp.ndarray
+
+
+def sort_lanes(num_lanes: int, state: TrafficState) -> SortedLanes:
+    """Sort the slots by (lane, position), free slots last."""
+    n = state.num_slots
+    key = jnp.where(state.active, state.lane, num_lanes).astype(jnp.int32)
+    lane, position, order = jax.lax.sort(
+        (key, state.position, jnp.arange(n, dtype=jnp.int32)), num_keys=2)
+    rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
+    first = jnp.searchsorted(lane, jnp.arange(num_lanes + 1, dtype=jnp.int32), side="left")
+    return SortedLanes(order, rank, lane, position, first.astype(jnp.int32))
+
+
+def _resolve(network: Network, s: SortedLanes, lane, rank, lead: bool):
+    """Slot at ``rank`` if it holds a vehicle of ``lane`` (an in-range lane index), else on a
+    ring the lane's first (leader) or last (follower) vehicle, else ``NO_LEADER``."""
+    lo, hi = s.first[lane], s.first[lane + 1]
+    inside = (rank >= lo) & (rank < hi)
+    if network.topology == "ring":
+        rank = jnp.where(inside, rank, lo if lead else hi - 1)
+        inside = hi > lo
+    slot = s.order[jnp.clip(rank, 0, s.order.shape[0] - 1)]
+    return jnp.where(inside, slot, NO_LEADER)
+
+
+def _leader_gap(network: Network, road: RoadParams, state: TrafficState, leader):
+    """Gap (m) to ``leader`` (slots or ``NO_LEADER``) and its speed (m/s), (N,) each."""
+    x, length = state.position, state.length
+    lx, ll = state.position[leader], state.length[leader]
+    if network.topology == "ring":
+        gap = jnp.where(leader == jnp.arange(state.num_slots), road.length - length,
+                        jnp.mod(lx - x, road.length) - ll)
+    else:
+        gap = lx - ll - x
+    has = leader != NO_LEADER
+    return jnp.where(has, gap, FREE_GAP), jnp.where(has, state.speed[leader], state.speed)
+
+
+def _follower_gap(network: Network, road: RoadParams, state: TrafficState, follower):
+    """Gap (m) from ``follower`` (slots or ``NO_LEADER``) and its speed (m/s), (N,) each."""
+    x, length, fx = state.position, state.length, state.position[follower]
+    if network.topology == "ring":
+        gap = jnp.where(follower == jnp.arange(state.num_slots), road.length - length,
+                        jnp.mod(x - fx, road.length) - length)
+    else:
+        gap = x - length - fx
+    has = follower != NO_LEADER
+    return jnp.where(has, gap, FREE_GAP), jnp.where(has, state.speed[follower], 0.0)
+
+
+def own_lane(network: Network, state: TrafficState, s: SortedLanes):
+    """Leader and follower slots in each vehicle's own lane: two arrays (N,)."""
+    lane = jnp.clip(jnp.where(state.active, state.lane, 0), 0, network.num_lanes - 1)
+    leader = _resolve(network, s, lane, s.rank + 1, lead=True)
+    follower = _resolve(network, s, lane, s.rank - 1, lead=False)
+    return leader, follower
+
+
+def other_lane(network: Network, s: SortedLanes, state: TrafficState, offset: int):
+    """Leader and follower slots in the lane ``offset`` to the left (+) / right (-): (N,) each,
+    ``NO_LEADER`` where that lane does not exist."""
+    target = state.lane + offset
+    valid = (target >= 0) & (target < network.num_lanes)
+    k = jnp.clip(target, 0, network.num_lanes - 1)
+    lanes = jnp.arange(network.num_lanes, dtype=jnp.int32)[:, None]
+    masked = jnp.where(s.lane[None] < lanes, -jnp.inf,
+                       jnp.where(s.lane[None] > lanes, jnp.inf, s.position[None]))
+    ahead = jax.vmap(lambda keys: jnp.searchsorted(keys, state.position, side="right"))(masked)
+    j = jnp.take_along_axis(ahead, k[None], axis=0)[0]
+    leader = _resolve(network, s, k, j, lead=True)
+    follower = _resolve(network, s, k, j - 1, lead=False)
+    return jnp.where(valid, leader, NO_LEADER), jnp.where(valid, follower, NO_LEADER)
+
+
+def find_neighbours(network: Network, road: RoadParams, state: TrafficState) -> Neighbours:
+    """Leaders and followers of every slot in the lanes right of, at and left of its own."""
+    s = sort_lanes(network.num_lanes, state)
+    rows = []
+    for offset in OFFSETS:
+        if offset == 0:
+            leader, follower = own_lane(network, state, s)
+        else:
+            leader, follower = other_lane(network, s, state, offset)
+        rows.append((leader, follower, *_leader_gap(network, road, state, leader),
+                     *_follower_gap(network, road, state, follower)))
+    leader, follower, lg, lv, fg, fv = (jnp.stack(r) for r in zip(*rows, strict=True))
+    return Neighbours(leader, lg, lv, follower, fg, fv)
+
+
+def find_leaders(network: Network, road: RoadParams, state: TrafficState):
+    """Own-lane leader slot, gap (m) and leader speed (m/s) of every slot on a multi-lane network,
+    arrays (N,); the end of a lane that stops before the exit is a stopped leader."""
+    s = sort_lanes(network.num_lanes, state)
+    lane = jnp.clip(jnp.where(state.active, state.lane, 0), 0, network.num_lanes - 1)
+    leader = _resolve(network, s, lane, s.rank + 1, lead=True)
+    gap, v_lead = _leader_gap(network, road, state, leader)
+    if network.topology == "open":
+        gap, v_lead = lane_end_obstacle(road, state.lane, state.position, gap, v_lead)
+    return leader, gap, v_lead
