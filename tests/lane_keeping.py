@@ -8,6 +8,10 @@ the drift unstable. The expert steers a* = kappa(p) - (lam + gain) y, so from y0
 y = 0 exactly: behaviour cloning never sees an offset and cannot learn to correct one, while
 DAgger's learner drifts, is labelled, and learns. Observation per car [sin p, cos p, y / y_scale]
 (num_lanes, 3); action per car (num_lanes, 1) in [-a_max, a_max] m/s; reward -mean(y^2) per step.
+
+Why BC fails on every seed: its data has y = 0, so the weights that read y get no gradient and its
+feedback gain on y is whatever initialisation left, of order 1 / y_scale (m/s per m); the lane
+needs a gain above lam to be stable, which a y_scale of 10 puts out of chance's reach.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ class LaneKeeping(Env):
     num_lanes: int = 2
     horizon: int = 100
     a_max: float = 10.0  # m/s
-    y_scale: float = 1.0  # m per observation unit
+    y_scale: float = 10.0  # m per observation unit
     name: str = "lane-keeping"
 
     def default_params(self):
