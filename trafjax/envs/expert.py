@@ -19,3 +19,9 @@ class ExpertEnv(Protocol):
         """The action the expert takes in ``state``: the shape, units and bounds of
         ``action_space(params)``. Pure and jit-able; unbatched (``vmap`` for a batch)."""
         ...
+
+    def agent_mask(self, state: Any, params: Any) -> jnp.ndarray:
+        """Bool of the observation's leading (per-agent) axes, ``()`` for a vector observation:
+        which rows of the observation in ``state`` are agents under control now (a learner
+        weights the others 0). Pure and jit-able; unbatched."""
+        ...
