@@ -75,5 +75,8 @@ class LaneKeeping(Env):
         a = params.curve * jnp.sin(state.p) - (params.lam + params.gain) * state.y
         return jnp.clip(a, -self.a_max, self.a_max)[:, None]
 
+    def agent_mask(self, state, params):
+        return jnp.ones((self.num_lanes,), bool)
+
     def _obs(self, state):
         return jnp.stack([jnp.sin(state.p), jnp.cos(state.p), state.y / self.y_scale], -1)

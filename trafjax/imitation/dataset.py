@@ -13,8 +13,9 @@ observation beyond the last is flattened into the sample axis, so one env step g
 samples of ``(obs_dim,)`` with labels ``(act_dim,)``. A vector observation ``(obs_dim,)`` gives
 one sample per step. The dataset is a ``trafjax.rl.replay`` ring of samples
 ``{"obs": (obs_dim,), "label": (act_dim,) in [-1, 1], "weight": ()}``: labels in half-ranges of
-the action box, weight 1 for steps of a running episode and 0 for steps after it ended (a
-crash), which the loss masks out.
+the action box, weight 1 for the rows of agents under control (``ExpertEnv.agent_mask``: the
+bottleneck's absent AV rows are 0) in a running episode and 0 after it ended (a crash), which
+the loss masks out.
 """
 
 from __future__ import annotations
@@ -30,13 +31,15 @@ from trafjax.rl.actions import unscale_action
 
 class Rollouts(NamedTuple):
     """Labelled rollouts, leaves (num_rollouts, horizon, ...): ``obs`` (..., agents..., obs_dim),
-    ``label`` (..., agents..., act_dim) the expert's actions in env units, ``reward`` and
-    ``alive`` (...,) (the episode was running before the step)."""
+    ``label`` (..., agents..., act_dim) the expert's actions in env units, ``weight``
+    (..., agents...) float 1 for the rows of agents under control in a running episode
+    (``env.agent_mask``) and 0 for the others, ``reward`` (...,) (0 after the episode
+    ended)."""
 
     obs: jnp.ndarray
     label: jnp.ndarray
+    weight: jnp.ndarray
     reward: jnp.ndarray
-    alive: jnp.ndarray
 
 
 def agents(obs_shape: tuple[int, ...], act_shape: tuple[int, ...]) -> int:
@@ -68,7 +71,8 @@ def labelled_rollout(env, params, act, key, expert_prob) -> Rollouts:
         action = jnp.where(expert, label, act(obs))
         next_obs, state, reward, terminated, truncated, _ = env.step(k_step, state, action,
                                                                      params)
-        out = Rollouts(obs, label, jnp.where(alive, reward, 0.0), alive)
+        weight = (env.agent_mask(state, params) & alive).astype(jnp.float32)
+        out = Rollouts(obs, label, weight, jnp.where(alive, reward, 0.0))
         return (next_obs, state, alive & ~(terminated | truncated)), out
 
     init = (obs, state, jnp.ones((), bool))
@@ -88,9 +92,7 @@ def to_samples(rollouts: Rollouts, low, high, sample_every: int) -> dict:
     (``low``, ``high``: arrays of the action's shape). -> leaves (N, ...)."""
     obs = rollouts.obs[:, ::sample_every]
     label = unscale_action(rollouts.label[:, ::sample_every], low, high)
-    alive = rollouts.alive[:, ::sample_every].astype(jnp.float32)
-    weight = jnp.broadcast_to(alive.reshape(alive.shape + (1,) * (label.ndim - 3)),
-                              label.shape[:-1])
+    weight = rollouts.weight[:, ::sample_every]
     return {"obs": obs.reshape(-1, obs.shape[-1]), "label": label.reshape(-1, label.shape[-1]),
             "weight": weight.reshape(-1)}
 
@@ -105,6 +107,6 @@ def action_rmse(rollouts: Rollouts, act) -> jnp.ndarray:
     running steps of ``rollouts``, in env action units: the imitation error on the states the
     rollouts visited."""
     pred = jax.vmap(jax.vmap(act))(rollouts.obs)
-    sq = jnp.mean((pred - rollouts.label) ** 2, axis=tuple(range(2, pred.ndim)))
-    w = rollouts.alive.astype(jnp.float32)
+    sq = jnp.mean((pred - rollouts.label) ** 2, axis=-1)
+    w = rollouts.weight
     return jnp.sqrt(jnp.sum(w * sq) / jnp.maximum(jnp.sum(w), 1.0))

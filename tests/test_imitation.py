@@ -1,0 +1,140 @@
+"""Imitation learning: the labelled samples, DAgger's aggregation of the learner's own states,
+behaviour cloning's compounding error against DAgger's recovery, and a runner round trip."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from lane_keeping import LaneKeeping
+
+from trafjax import experiments, runfolder, runner
+from trafjax.imitation import dataset
+from trafjax.imitation.dagger import ImitationConfig, make_train
+from trafjax.rl.trainer import policy_episode
+from trafjax.validation import ValidationError
+
+ENV = LaneKeeping()
+PARAMS = ENV.default_params()
+SMALL = dict(expert_rollouts=4, updates_per_iter=100, buffer_size=8_000, normalize_obs=False,
+             dropout=0.0)
+
+
+def expert_label(obs, p=PARAMS):
+    """The lane-keeping expert from its observation [sin p, cos p, y / y_scale], in m/s."""
+    a = p.curve * obs[..., 0] - (p.lam + p.gain) * ENV.y_scale * obs[..., 2]
+    return np.clip(a, -ENV.a_max, ENV.a_max)
+
+
+def test_samples_flatten_agents_keep_every_kth_step_and_mask_absent_or_ended_rows():
+    h, n = 5, 2  # horizon, agents
+    obs = jnp.arange(1 * h * n * 3, dtype=jnp.float32).reshape(1, h, n, 3)
+    label = jnp.full((1, h, n, 1), 5.0).at[0, 1, 1, 0].set(-10.0)
+    weight = jnp.ones((1, h, n)).at[0, 3:].set(0.0).at[0, 2, 1].set(0.0)  # ended; an absent AV
+    rollouts = dataset.Rollouts(obs, label, weight, jnp.zeros((1, h)))
+    s = dataset.to_samples(rollouts, np.full((n, 1), -10.0), np.full((n, 1), 10.0), 2)
+    # steps 0, 2, 4 kept, each giving n samples in agent order
+    np.testing.assert_array_equal(s["obs"], obs[0, ::2].reshape(-1, 3))
+    np.testing.assert_allclose(s["label"][:, 0], [0.5] * 6)  # 5 m/s in half-ranges of +-10
+    np.testing.assert_array_equal(s["weight"], [1, 1, 1, 0, 0, 0])
+    assert dataset.samples_per_rollout(h, n, 2) == 6
+    assert dataset.agents((10, 15), (10, 1)) == 10 and dataset.agents((4,), (1,)) == 1
+    with pytest.raises(ValueError, match="leading"):
+        dataset.agents((10, 15), (9, 1))
+
+
+def one_iteration(variant):
+    trainer = make_train(ImitationConfig(variant=variant, num_iterations=1, **SMALL), ENV,
+                         PARAMS)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(3), trainer.default_hparams)
+    state, metrics = jax.jit(trainer.iteration)(state)
+    n0 = SMALL["expert_rollouts"] * ENV.horizon * ENV.num_lanes
+    new = jax.tree.map(lambda x: np.asarray(x[n0:int(state.buffer.size)]), state.buffer.data)
+    return trainer, state, metrics, new
+
+
+def test_dagger_aggregates_expert_labels_on_the_learners_own_states():
+    trainer, state, metrics, new = one_iteration("dagger")
+    assert int(state.buffer.size) == (SMALL["expert_rollouts"] + 1) * ENV.horizon * ENV.num_lanes
+    obs, label = new["obs"], new["label"][:, 0] * ENV.a_max  # back to m/s
+    # the labels are the expert's actions on the stored states
+    np.testing.assert_allclose(label, expert_label(obs), rtol=1e-5, atol=1e-5)
+    # the stored states are the learner's trajectory: replay its actions through the dynamics
+    act = np.asarray(jax.vmap(trainer.policy(state))(obs.reshape(-1, ENV.num_lanes, 3)))
+    traj = obs.reshape(-1, ENV.num_lanes, 3)  # (horizon, lanes, 3)
+    y, sin_p = traj[:, :, 2] * ENV.y_scale, traj[:, :, 0]
+    drift = PARAMS.lam * y + act[..., 0] - PARAMS.curve * sin_p
+    y_next = np.clip(y + PARAMS.dt * drift, -PARAMS.y_max, PARAMS.y_max)
+    np.testing.assert_allclose(y_next[:-1], y[1:], atol=1e-4)
+    # states the expert never visits (it keeps y = 0): the learner drifted off the lane
+    assert np.max(np.abs(y)) > 0.1
+    assert float(metrics["mean_return"]) < -1.0 and float(metrics["action_rmse"]) > 0.1
+
+
+def test_bc_aggregates_only_the_experts_states():
+    _, _, metrics, new = one_iteration("bc")
+    np.testing.assert_array_equal(new["obs"][:, 2], 0.0)  # the expert keeps y = 0 exactly
+    np.testing.assert_allclose(new["label"][:, 0] * ENV.a_max, expert_label(new["obs"]),
+                               rtol=1e-5, atol=1e-5)
+    assert float(metrics["mean_return"]) == 0.0
+
+
+def learner_returns(variant, seeds=3):
+    trainer = make_train(ImitationConfig(variant=variant, num_iterations=8, **SMALL), ENV,
+                         PARAMS)
+    states, metrics = jax.jit(trainer.vmap_seeds)(jax.random.split(jax.random.PRNGKey(7), seeds))
+
+    def episode(state, key):
+        rewards, _ = policy_episode(ENV, PARAMS, trainer.policy(state), key,
+                                    lambda step: step.reward)
+        return jnp.sum(rewards)
+
+    keys = jax.random.split(jax.random.PRNGKey(11), 4)
+    returns = jax.vmap(lambda s: jax.vmap(lambda k: episode(s, k))(keys))(states)
+    return np.asarray(returns), jax.device_get(metrics)
+
+
+def test_bc_fails_and_dagger_recovers():
+    """Compounding error: BC fits the expert on the expert's states (tiny error there) but,
+    never shown an offset, drifts off the lane (return near -y_max^2 per step); DAgger, labelled
+    on its own drifting states, learns the correction and keeps the lane, on every seed."""
+    bc, bc_metrics = learner_returns("bc")
+    dagger, dagger_metrics = learner_returns("dagger")
+    assert np.all(np.asarray(bc_metrics["action_rmse"])[:, -1] < 0.1)  # on the expert's states
+    assert np.all(bc < -50.0), bc  # the worst possible is -4 per step, -400
+    assert np.all(dagger > -1.0), dagger
+    assert np.all(np.asarray(dagger_metrics["action_rmse"])[:, -1] < 0.1)  # on its own states
+    assert np.all(np.diff(np.asarray(dagger_metrics["dataset_size"]), axis=1) == 200)
+
+
+def test_bad_configs_are_one_line_errors():
+    with pytest.raises(ValidationError, match="buffer_size"):
+        make_train(ImitationConfig(buffer_size=100, expert_rollouts=1), ENV, PARAMS)
+    with pytest.raises(ValidationError, match="ExpertEnv"):
+        from tasks import PointMass
+        make_train(ImitationConfig(), PointMass(), PointMass().default_params())
+    with pytest.raises(ValidationError, match="dropout"):
+        ImitationConfig(dropout=1.0)
+    with pytest.raises(ValidationError, match="variant"):
+        ImitationConfig(variant="gail")
+
+
+def test_runner_round_trip_and_resume(tmp_path):
+    """Through the shared runner: metrics.csv with the imitation metrics and the periodic
+    evaluation, checkpoints, and a resume that restores the dataset and goes on aggregating."""
+    config = ImitationConfig(num_iterations=4, **SMALL)
+    exp = experiments.Experiment("lane_dagger", "imitation", "lane-keeping", config, {}, {},
+                                 seeds=2)
+    run = runner.Run(exp, ENV, PARAMS, make_train(config, ENV, PARAMS), 0)
+    runner.train(run, tmp_path, progress=False, checkpoint_every=1, stop_after_chunks=2)
+    assert len(runfolder.read_rows(tmp_path / "metrics.csv")) == 2 * 2
+    _, final = runner.train(run, tmp_path, progress=False, checkpoint_every=1, resume=True)
+    rows = runfolder.read_rows(tmp_path / "metrics.csv")
+    assert len(rows) == 4 * 2
+    for name in ("env_steps", "mean_return", "loss", "action_rmse", "dataset_size",
+                 "eval_return"):
+        assert name in rows[0], name
+    per_rollout = ENV.horizon * ENV.num_lanes
+    sizes = sorted(int(float(r["dataset_size"])) for r in rows if int(r["seed"]) == 0)
+    assert sizes == [(SMALL["expert_rollouts"] + i) * per_rollout for i in range(1, 5)]
+    np.testing.assert_array_equal(final.env_steps, [(4 + 4) * ENV.horizon] * 2)
+    assert all(np.isfinite(float(r["eval_return"])) for r in rows)
