@@ -25,21 +25,35 @@ def expert_label(obs, p=PARAMS):
     return np.clip(a, -ENV.a_max, ENV.a_max)
 
 
-def test_samples_flatten_agents_keep_every_kth_step_and_mask_absent_or_ended_rows():
-    h, n = 5, 2  # horizon, agents
+def test_samples_flatten_agents_and_keep_the_weights():
+    h, n = 3, 2  # recorded steps, agents
     obs = jnp.arange(1 * h * n * 3, dtype=jnp.float32).reshape(1, h, n, 3)
     label = jnp.full((1, h, n, 1), 5.0).at[0, 1, 1, 0].set(-10.0)
-    weight = jnp.ones((1, h, n)).at[0, 3:].set(0.0).at[0, 2, 1].set(0.0)  # ended; an absent AV
-    rollouts = dataset.Rollouts(obs, label, weight, jnp.zeros((1, h)))
-    s = dataset.to_samples(rollouts, np.full((n, 1), -10.0), np.full((n, 1), 10.0), 2)
-    # steps 0, 2, 4 kept, each giving n samples in agent order
-    np.testing.assert_array_equal(s["obs"], obs[0, ::2].reshape(-1, 3))
-    np.testing.assert_allclose(s["label"][:, 0], [0.5] * 6)  # 5 m/s in half-ranges of +-10
+    weight = jnp.ones((1, h, n)).at[0, 2:].set(0.0).at[0, 1, 1].set(0.0)  # ended; an absent AV
+    s = dataset.to_samples(dataset.Rollouts(obs, label, weight, jnp.zeros(1)),
+                           np.full((n, 1), -10.0), np.full((n, 1), 10.0))
+    np.testing.assert_array_equal(s["obs"], obs.reshape(-1, 3))  # steps, then agents in order
+    np.testing.assert_allclose(s["label"][:, 0], [0.5, 0.5, 0.5, -1, 0.5, 0.5])  # half-ranges
     np.testing.assert_array_equal(s["weight"], [1, 1, 1, 0, 0, 0])
-    assert dataset.samples_per_rollout(h, n, 2) == 6
     assert dataset.agents((10, 15), (10, 1)) == 10 and dataset.agents((4,), (1,)) == 1
     with pytest.raises(ValueError, match="leading"):
         dataset.agents((10, 15), (9, 1))
+
+
+def test_a_rollout_records_one_step_in_k_of_the_same_episode():
+    env = LaneKeeping(horizon=23)
+    key = jax.random.PRNGKey(0)
+    every = dataset.labelled_rollout(env, PARAMS, None, key, 1.0, 1, False)
+    sparse = dataset.labelled_rollout(env, PARAMS, None, key, 1.0, 5, False)
+    assert sparse.obs.shape == (5, 2, 3) == (dataset.samples_per_rollout(23, 1, 5), 2, 3)
+    for a, b in zip(every[:3], sparse[:3], strict=True):
+        np.testing.assert_allclose(a[::5], b, atol=1e-6)
+    np.testing.assert_allclose(every.returns, sparse.returns, rtol=1e-5)
+    # a learner rollout labels only what it records, and the labels are the expert's there
+    act = lambda obs: jnp.full((2, 1), 0.3)  # noqa: E731
+    learner = dataset.labelled_rollout(env, PARAMS, act, key, 0.0, 5, False)
+    np.testing.assert_allclose(learner.label[..., 0], expert_label(learner.obs), atol=1e-5)
+    assert np.abs(learner.obs[..., 2]).max() > 0.01  # the constant action drifts off the lane
 
 
 def one_iteration(variant):

@@ -129,11 +129,14 @@ def make_train(config: ImitationConfig, env, env_params) -> Trainer:
         """The deterministic policy: obs (..., obs_dim) -> action (..., act_dim) in the box."""
         return lambda obs: scale_action(net.apply(params, norm(stats, obs)), low, high)
 
+    label_every_step = config.variant == "dagger" and config.beta > 0.0  # the expert may act
+
     def aggregate(buffer, stats, key, act, prob, num: int):
-        """``num`` new labelled episodes of ``act`` into the dataset; -> (buffer, stats,
-        rollouts)."""
-        rollouts = dataset.labelled_rollouts(env, env_params, act, key, prob, num)
-        samples = dataset.to_samples(rollouts, low, high, config.sample_every)
+        """``num`` new labelled episodes of ``act`` (None: the expert) into the dataset; ->
+        (buffer, stats, rollouts)."""
+        rollouts = dataset.labelled_rollouts(env, env_params, act, key, prob, num,
+                                             config.sample_every, label_every_step)
+        samples = dataset.to_samples(rollouts, low, high)
         stats = stats.update(samples["obs"]) if config.normalize_obs else stats
         return replay.add_batch(buffer, samples), stats, rollouts
 
@@ -145,7 +148,7 @@ def make_train(config: ImitationConfig, env, env_params) -> Trainer:
                    "weight": jnp.zeros(())}
         buffer, stats = replay.init(example, config.buffer_size), RunningStats.create(obs_dim)
         if config.expert_rollouts:
-            buffer, stats, _ = aggregate(buffer, stats, k_data, actor(params, stats), 1.0,
+            buffer, stats, _ = aggregate(buffer, stats, k_data, None, 1.0,
                                          config.expert_rollouts)
         steps = jnp.asarray(config.expert_rollouts * env.horizon, jnp.int32)
         return ImitationState(params, opt_state, buffer, stats, key, steps, copy_tree(hparams))
@@ -178,14 +181,14 @@ def make_train(config: ImitationConfig, env, env_params) -> Trainer:
         k_updates, k_data, key = jax.random.split(state.key, 3)
         params, opt_state, losses = updates(state, k_updates)
         act = actor(params, state.obs_stats)
-        prob = 1.0 if config.variant == "bc" else state.hparams["beta"]
-        buffer, stats, rollouts = aggregate(state.buffer, state.obs_stats, k_data, act, prob,
-                                            config.rollouts_per_iter)
+        buffer, stats, rollouts = aggregate(
+            state.buffer, state.obs_stats, k_data, None if config.variant == "bc" else act,
+            state.hparams["beta"], config.rollouts_per_iter)
         state = state.replace(params=params, opt_state=opt_state, buffer=buffer,
                               obs_stats=stats, key=key,
                               env_steps=state.env_steps + config.rollouts_per_iter * env.horizon)
         metrics = {"env_steps": state.env_steps,
-                   "mean_return": jnp.mean(dataset.episode_returns(rollouts)),
+                   "mean_return": jnp.mean(rollouts.returns),
                    "loss": jnp.mean(losses), "action_rmse": dataset.action_rmse(rollouts, act),
                    "dataset_size": buffer.size}
         return state, metrics

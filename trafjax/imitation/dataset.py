@@ -1,11 +1,12 @@
 """Labelled rollouts and the aggregated dataset of imitation learning.
 
 A *labelled rollout* is one ``env.horizon``-step episode of an ``ExpertEnv`` from ``env.reset``
-in which, at every step, the expert labels the state the step starts from
-(``env.expert_action(state, params)``) and the executed action is either that label (an expert
-step) or the learner's action on the observation. DAgger's rollouts are the learner's (an expert
-step with probability ``beta``), behaviour cloning's are all the expert's; the labels are the
-expert's in both, so the dataset is always (observation, expert action) pairs.
+that records one step in ``sample_every``: the observation, the expert's label of the state the
+step starts from (``env.expert_action(state, params)``) and the rows' weights. The executed
+action is either the expert's (an expert step) or the learner's on the observation. DAgger's
+rollouts are the learner's (an expert step with probability ``beta``), behaviour cloning's are
+all the expert's; the labels are the expert's in both, so the dataset is always (observation,
+expert action) pairs.
 
 Per-agent observations. An env whose observation is per AV, ``(num_av, obs_dim)`` with actions
 ``(num_av, act_dim)``, is learnt by one shared per-AV policy: every leading axis of the
@@ -30,16 +31,15 @@ from trafjax.rl.actions import unscale_action
 
 
 class Rollouts(NamedTuple):
-    """Labelled rollouts, leaves (num_rollouts, horizon, ...): ``obs`` (..., agents..., obs_dim),
-    ``label`` (..., agents..., act_dim) the expert's actions in env units, ``weight``
+    """Labelled rollouts, leaves (num_rollouts, recorded steps, ...): ``obs`` (..., agents...,
+    obs_dim), ``label`` (..., agents..., act_dim) the expert's actions in env units, ``weight``
     (..., agents...) float 1 for the rows of agents under control in a running episode
-    (``env.agent_mask``) and 0 for the others, ``reward`` (...,) (0 after the episode
-    ended)."""
+    (``env.agent_mask``) and 0 for the others; ``returns`` (num_rollouts,) the episodes'."""
 
     obs: jnp.ndarray
     label: jnp.ndarray
     weight: jnp.ndarray
-    reward: jnp.ndarray
+    returns: jnp.ndarray
 
 
 def agents(obs_shape: tuple[int, ...], act_shape: tuple[int, ...]) -> int:
@@ -56,50 +56,75 @@ def samples_per_rollout(horizon: int, num_agents: int, sample_every: int) -> int
     return -(-horizon // sample_every) * num_agents
 
 
-def labelled_rollout(env, params, act, key, expert_prob) -> Rollouts:
-    """One labelled episode (leaves with a leading horizon axis). ``act(obs) -> action`` in env
-    units; each step executes the expert's label with probability ``expert_prob`` (a scalar,
-    traced or not; 1: an expert rollout), else ``act(obs)``."""
+class Carry(NamedTuple):
+    obs: jnp.ndarray
+    state: object
+    alive: jnp.ndarray  # () bool: the episode is still running
+    ret: jnp.ndarray  # () the episode's return so far
+
+
+def labelled_rollout(env, params, act, key, expert_prob, sample_every: int,
+                     label_every_step: bool) -> Rollouts:
+    """One labelled episode of ``env.horizon`` steps, recording one step in ``sample_every``
+    (leaves with a leading ceil(horizon / sample_every) axis; ``returns`` the return, ()).
+
+    ``act(obs) -> action`` in env units, or None for an expert rollout. With ``act``, each step
+    executes the expert's action with probability ``expert_prob`` (traced or not), else
+    ``act(obs)``; the expert is consulted on unrecorded steps only if ``label_every_step``
+    (static: ``expert_prob`` may be above 0), so a pure learner rollout labels just the states
+    it records."""
     k_reset, k_run = jax.random.split(key)
     obs, state = env.reset(k_reset, params)
 
-    def body(carry, k):
-        obs, state, alive = carry
+    def step(c: Carry, k, label):
         k_mix, k_step = jax.random.split(k)
-        label = env.expert_action(state, params)
-        expert = jax.random.uniform(k_mix) < expert_prob
-        action = jnp.where(expert, label, act(obs))
-        next_obs, state, reward, terminated, truncated, _ = env.step(k_step, state, action,
-                                                                     params)
-        weight = (env.agent_mask(state, params) & alive).astype(jnp.float32)
-        out = Rollouts(obs, label, weight, jnp.where(alive, reward, 0.0))
-        return (next_obs, state, alive & ~(terminated | truncated)), out
+        if act is not None:
+            learner = act(c.obs)
+            if label is not None:
+                learner = jnp.where(jax.random.uniform(k_mix) < expert_prob, label, learner)
+        action = label if act is None else learner
+        obs, state, reward, terminated, truncated, _ = env.step(k_step, c.state, action, params)
+        return Carry(obs, state, c.alive & ~(terminated | truncated),
+                     c.ret + jnp.where(c.alive, reward, 0.0))
 
-    init = (obs, state, jnp.ones((), bool))
-    _, out = jax.lax.scan(body, init, jax.random.split(k_run, env.horizon))
-    return out
+    def plain(c, k):
+        label = env.expert_action(c.state, params) if act is None or label_every_step else None
+        return step(c, k, label), None
+
+    def chunk(c: Carry, keys):
+        """A recorded step, then the rest of the chunk unrecorded."""
+        label = env.expert_action(c.state, params)
+        weight = (env.agent_mask(c.state, params) & c.alive).astype(jnp.float32)
+        record = (c.obs, label, weight)
+        c = step(c, keys[0], label)
+        c, _ = jax.lax.scan(plain, c, keys[1:])
+        return c, record
+
+    keys = jax.random.split(k_run, env.horizon)
+    full = env.horizon // sample_every * sample_every
+    c = Carry(obs, state, jnp.ones((), bool), jnp.zeros(()))
+    c, records = jax.lax.scan(chunk, c, keys[:full].reshape(-1, sample_every, *keys.shape[1:]))
+    if full < env.horizon:  # a last, shorter chunk
+        c, last = chunk(c, keys[full:])
+        records = jax.tree.map(lambda r, x: jnp.concatenate([r, x[None]]), records, last)
+    return Rollouts(*records, c.ret)
 
 
-def labelled_rollouts(env, params, act, key, expert_prob, num: int) -> Rollouts:
-    """``num`` labelled episodes, vmapped (leaves (num, horizon, ...))."""
+def labelled_rollouts(env, params, act, key, expert_prob, num: int, sample_every: int,
+                      label_every_step: bool) -> Rollouts:
+    """``num`` labelled episodes, vmapped (leaves with a leading (num,) axis)."""
     keys = jax.random.split(key, num)
-    return jax.vmap(lambda k: labelled_rollout(env, params, act, k, expert_prob))(keys)
+    return jax.vmap(lambda k: labelled_rollout(env, params, act, k, expert_prob, sample_every,
+                                               label_every_step))(keys)
 
 
-def to_samples(rollouts: Rollouts, low, high, sample_every: int) -> dict:
-    """The dataset samples of ``rollouts``: one step in ``sample_every`` of each episode, the
-    agent axes flattened into the sample axis; labels scaled to [-1, 1] by the action box
-    (``low``, ``high``: arrays of the action's shape). -> leaves (N, ...)."""
-    obs = rollouts.obs[:, ::sample_every]
-    label = unscale_action(rollouts.label[:, ::sample_every], low, high)
-    weight = rollouts.weight[:, ::sample_every]
+def to_samples(rollouts: Rollouts, low, high) -> dict:
+    """The dataset samples of ``rollouts``, the episode, step and agent axes flattened into one
+    sample axis; labels scaled to [-1, 1] by the action box (``low``, ``high``: arrays of the
+    action's shape). -> leaves (N, ...)."""
+    obs, label = rollouts.obs, unscale_action(rollouts.label, low, high)
     return {"obs": obs.reshape(-1, obs.shape[-1]), "label": label.reshape(-1, label.shape[-1]),
-            "weight": weight.reshape(-1)}
-
-
-def episode_returns(rollouts: Rollouts) -> jnp.ndarray:
-    """(num,) returns of the episodes (rewards of running steps summed)."""
-    return jnp.sum(rollouts.reward, axis=1)
+            "weight": rollouts.weight.reshape(-1)}
 
 
 def action_rmse(rollouts: Rollouts, act) -> jnp.ndarray:
