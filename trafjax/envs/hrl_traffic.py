@@ -30,9 +30,9 @@ from flax import struct
 
 from trafjax.envs.base import Box, Env, finite_action
 from trafjax.envs.ring import check_length_range, check_rings_fit, draw_ring_length
-from trafjax.sim import metrics
+from trafjax.sim import controllers, metrics
 from trafjax.sim.scenarios import Scenario, open_road, ring
-from trafjax.sim.state import AV, HUMAN, TrafficState
+from trafjax.sim.state import AV, TrafficState
 from trafjax.sim.step import MAX_DT, SimParams
 from trafjax.validation import (
     FINITE,
@@ -373,21 +373,17 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
         return frames.reshape(-1), state
 
     def step(self, key, state: HighwayHRLState, action, params: HighwayHRLParams):
-        before = state.traffic
-        n = self.num_slots
-        slots, valid = self.controlled(before)
+        sim = self.scenario.sim
         command, bad_actions = _scale_action(jnp.reshape(action, (self.num_controlled,)),
                                              params.sim)
-        # Only the controlled AVs are AVs for this step; the others drive as humans.
-        is_ctrl = jnp.zeros(n, bool).at[slots].set(valid)
-        av_accel = jnp.zeros(n).at[slots].set(jnp.where(valid, command, 0.0))
-        masked = before.replace(kind=jnp.where(is_ctrl, AV, HUMAN).astype(before.kind.dtype))
-        after = self.scenario.sim.step(params.sim, masked, key, av_accel)
-        # Restore the AV kind of vehicles that stayed (not of a slot refilled by the inflow).
-        inserted = (after.num_inserted > before.num_inserted) & (
-            jnp.arange(n) == before.insert_slot)
-        keep = before.active & after.active & ~inserted & (before.kind == AV)
-        traffic = after.replace(kind=jnp.where(keep, AV, after.kind).astype(before.kind.dtype))
+        slots, valid = self.controlled(state.traffic)
+        av_accel = jnp.zeros(self.num_slots).at[slots].set(jnp.where(valid, command, 0.0))
+        # The controlled AVs take the action; every other vehicle (other AVs included) drives
+        # with the human model.
+        is_ctrl = jnp.zeros(self.num_slots, bool).at[slots].set(valid)
+        drive = jnp.where(is_ctrl, controllers.controller_id(sim.av_controller),
+                          controllers.HUMAN_DRIVEN).astype(jnp.int32)
+        traffic = sim.step(params.sim, state.traffic.replace(controller=drive), key, av_accel)
         frames = _push_frame(state.frames, self.frame(traffic))
         state = state.replace(traffic=traffic, t=state.t + 1, frames=frames)
         info = {

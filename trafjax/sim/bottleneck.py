@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from trafjax.sim import models, scenarios
-from trafjax.sim.state import AV, HUMAN, TrafficState
+from trafjax.sim import controllers, models, scenarios
+from trafjax.sim.state import AV, TrafficState
 from trafjax.sim.step import SimParams
 from trafjax.validation import POSITIVE, Range, Validated, checked, fail, validate
 
@@ -84,10 +84,9 @@ def with_bottleneck_headway(params: BottleneckParams, state: TrafficState) -> Tr
 def step_controlled(sim, sim_params: SimParams, state: TrafficState, key, av_accel, controlled):
     """One step in which only the AV slots in ``controlled`` (N,) bool take ``av_accel``; every
     other AV drives as a human this step (and stays an AV)."""
-    acting = state.replace(kind=jnp.where(controlled & (state.kind == AV), AV, HUMAN))
-    new = sim.step(sim_params, acting, key, av_accel)
-    # slots occupied before keep their kind; a slot the inflow just filled takes the new one
-    return new.replace(kind=jnp.where(state.active, state.kind, new.kind))
+    drive = jnp.where(controlled & (state.kind == AV), controllers.controller_id(sim.av_controller),
+                      controllers.HUMAN_DRIVEN)
+    return sim.step(sim_params, state.replace(controller=drive.astype(jnp.int32)), key, av_accel)
 
 
 def bottleneck_step(scenario, params: BottleneckParams, state: TrafficState, key,

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from trafjax.sim import models
+from trafjax.sim import controllers, models
 from trafjax.sim.lane_change import LaneChangeParams, LaneMemory
 from trafjax.sim.network import MAX_LENGTH, Network, RoadParams, virtual_leader
 from trafjax.sim.state import AV, HUMAN, PIState, TrafficState
@@ -124,6 +124,8 @@ class Scenario:
             lane=jnp.arange(n, dtype=jnp.int32) % num_lanes,
             active=present,
             kind=kind,
+            controller=jnp.where(kind == AV, controllers.controller_id(self.sim.av_controller),
+                                 controllers.HUMAN_DRIVEN).astype(jnp.int32),
             length=jnp.full(n, VEHICLE_LENGTH, jnp.float32),
             driver=self.drivers(params),
             leader=jnp.zeros(n, jnp.int32),
@@ -157,7 +159,7 @@ class Scenario:
         """``init`` then ``steps`` steps with every AV driving as a human (one compiled scan),
         with the clock reset to 0: the start of an episode whose traffic has settled (or whose
         waves have formed)."""
-        warmup = self.sim.replace(av_controller="human")
+        warmup = self.sim.replace(controllers=("human",))
 
         def body(traffic, k):
             return warmup.step(params, traffic, k), None

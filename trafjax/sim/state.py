@@ -46,6 +46,8 @@ class TrafficState:
     lane: jnp.ndarray  # (N,) int32
     active: jnp.ndarray  # (N,) bool
     kind: jnp.ndarray  # (N,) int32, HUMAN or AV
+    controller: jnp.ndarray  # (N,) int32, the controller driving each slot: an index into
+    # controllers.CONTROLLERS (human model, external action, FollowerStopper, PI)
     length: jnp.ndarray  # (N,) m, vehicle length
     driver: Any  # per-vehicle human-model params, each field (N,)
     leader: jnp.ndarray  # (N,) int32 slot of the leader, NO_LEADER for a free road / virtual leader

@@ -16,17 +16,18 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from trafjax.sim import lane_change, models, neighbours
+from trafjax.sim import controllers, lane_change, models, neighbours, noise
 from trafjax.sim.network import Network, RoadParams, find_leaders, speed_limit_ahead
 from trafjax.sim.state import AV, HUMAN, TrafficState
 from trafjax.validation import NON_NEGATIVE, POSITIVE, Range, Validated, checked, fail
 
-AVController = Literal["human", "external", "follower_stopper", "pi_saturation"]
+AVController = controllers.ControllerName
 NoiseForm = Literal["sqrt_dt", "unscaled"]
 MAX_DT = 2.0  # s, the longest step accepted: the thesis's scenarios use 0.1 to 1 s
 MAX_NOISE = 5.0  # m/s^2, the largest acceleration-noise std accepted (the thesis uses 0.2-0.3)
 NON_POSITIVE = Range(high=0.0)
 HUMAN_FAILSAFE_MARGIN = 0.01  # m: float32 rounding room, so a tight safe speed never overlaps
+AV_COUNT_SLACK = 1e-3  # vehicles: float32 rounding room in the every-k-th-vehicle AV rule
 
 
 @struct.dataclass
@@ -61,11 +62,20 @@ class Simulator:
 
     - ``human_model``: a key of ``models.HUMAN_MODELS``; every human (and every AV whose
       controller is ``human``) drives with it, using its own per-vehicle parameters.
-    - ``av_controller``: ``human`` (drives like the humans, noise included), ``external`` (the
-      acceleration comes from the caller, e.g. an RL action), ``follower_stopper`` or
-      ``pi_saturation``. Controller accelerations are clipped to [av_accel_min, av_accel_max].
+    - ``av_controller``: the controller (``controllers.CONTROLLERS``) an AV gets when it is
+      created (``Scenario.init``, the inflow): ``human`` (drives like the humans, noise
+      included), ``external`` (the acceleration comes from the caller, e.g. an RL action),
+      ``follower_stopper`` or ``pi_saturation``. Each slot is then driven by its own
+      ``TrafficState.controller``, which an env may change (``controllers``).
+    - ``controllers``: the static set of controllers the step computes; ``None`` (default) is
+      ``human`` and ``av_controller``. A slot whose controller is not in the set drives as a
+      human, so ``("human",)`` runs every vehicle as a human (a warm-up). Non-human controller
+      accelerations are clipped to [av_accel_min, av_accel_max].
     - ``noise_form``: ``sqrt_dt`` adds sqrt(dt) N(0, noise) (Flow since mid-2020); ``unscaled``
       adds N(0, noise) (the earlier papers).
+    - ``noise_generator``: how the N(0, 1) draws are made (``noise.GENERATORS``):
+      ``box_muller`` (default, ``noise.normal``: one fused Threefry-2x32 hash per two normals,
+      Box-Muller), ``threefry`` (``jax.random.normal``, the stream of earlier runs).
     - ``av_failsafe``: apply the safe-velocity failsafe (``models.safe_velocity``) to AVs not
       driving as humans, on the gap beyond ``failsafe_gap``.
     - ``human_failsafe``: cap human accelerations (noise included) by the same safe velocity on
@@ -81,7 +91,9 @@ class Simulator:
     network: Network
     human_model: str = "idm"
     av_controller: AVController = "external"
+    controllers: tuple[str, ...] | None = None
     noise_form: NoiseForm = "sqrt_dt"
+    noise_generator: noise.Generator = "box_muller"
     av_failsafe: bool = True
     human_failsafe: bool = True
     pi_history_steps: int = 380
@@ -93,6 +105,13 @@ class Simulator:
         if self.av_controller not in typing.get_args(AVController):
             raise fail("av_controller", self.av_controller,
                        f"one of {list(typing.get_args(AVController))}")
+        if self.controllers is not None and not (
+                isinstance(self.controllers, tuple)
+                and set(self.controllers) <= set(controllers.CONTROLLERS)):
+            raise fail("controllers", self.controllers,
+                       f"a tuple of names from {list(controllers.CONTROLLERS)}")
+        if self.noise_generator not in noise.GENERATORS:
+            raise fail("noise_generator", self.noise_generator, f"one of {list(noise.GENERATORS)}")
         if self.noise_form not in typing.get_args(NoiseForm):
             raise fail("noise_form", self.noise_form, f"one of {list(typing.get_args(NoiseForm))}")
         if not (isinstance(self.pi_history_steps, int) and self.pi_history_steps >= 1):
@@ -111,45 +130,32 @@ class Simulator:
         driver = state.driver.replace(v0=jnp.minimum(state.driver.v0, v0))
         accel = self.accel_fn(driver, state.speed, state.leader_speed, state.gap, params.dt)
         scale = jnp.sqrt(params.dt) if self.noise_form == "sqrt_dt" else 1.0
-        return accel + scale * params.noise * jax.random.normal(key, accel.shape)
+        z = noise.GENERATORS[self.noise_generator](key, accel.shape)
+        return accel + scale * params.noise * z
 
-    def av_accel(self, params: SimParams, state: TrafficState, external):
-        """AV controller acceleration (m/s^2) of every slot and the updated PI memory."""
-        v, v_lead, gap, dt = state.speed, state.leader_speed, state.gap, params.dt
-        lo, hi = params.av_accel_min, params.av_accel_max
-        pi = state.pi
-        if self.av_controller == "external":
-            if external is None:
-                raise ValueError("av_controller='external' needs av_accel in step()")
-            accel = jnp.clip(jnp.broadcast_to(external, v.shape), lo, hi)
-        elif self.av_controller == "follower_stopper":
-            v_cmd = models.follower_stopper_speed(params.follower_stopper, v, v_lead, gap)
-            accel = models.speed_to_accel(v_cmd, v, dt, lo, hi)
-        else:
-            h = pi.history.shape[-1]
-            history = pi.history.at[:, pi.count % h].set(v)
-            v_mean = jnp.sum(history, axis=-1) / jnp.minimum(pi.count + 1, h)
-            v_cmd = models.pi_saturation_speed(params.pi, v_mean, pi.v_cmd, v_lead, gap, v)
-            accel = models.speed_to_accel(v_cmd, v, dt, lo, hi)
-            pi = pi.replace(history=history, count=pi.count + 1, v_cmd=v_cmd)
-        if self.av_failsafe:  # keeps the gap above failsafe_gap (touching is not a margin)
-            accel = models.apply_failsafe(accel, v, v_lead, gap - params.failsafe_gap, dt)
-        return accel, pi
+    @property
+    def controller_set(self) -> tuple[str, ...]:
+        """The controllers the step computes, ``human`` first (static)."""
+        names = self.controllers or ("human", self.av_controller)
+        return tuple(c for c in controllers.CONTROLLERS if c in names or c == "human")
 
     def step(self, params: SimParams, state: TrafficState, key, av_accel=None) -> TrafficState:
-        """Advance by ``params.dt``. ``av_accel``: (N,) or scalar, read for AV slots only when
-        ``av_controller == 'external'``."""
+        """Advance by ``params.dt``. ``av_accel``: (N,) or scalar m/s^2, read for the slots whose
+        controller is ``external`` (needed when ``external`` is in ``controller_set``)."""
         accel = self.human_accel(params, state, key)
         if self.human_failsafe:
             accel = models.apply_failsafe(accel, state.speed, state.leader_speed,
                                           state.gap - HUMAN_FAILSAFE_MARGIN, params.dt)
         pi = state.pi
-        if self.av_controller != "human":
-            av, pi = self.av_accel(params, state, av_accel)
-            accel = jnp.where(state.kind == AV, av, accel)
+        others = self.controller_set[1:]
+        if others:
+            av, driven, pi = controllers.controlled_accel(others, params, state, av_accel,
+                                                          self.av_failsafe)
+            accel = jnp.where(driven, av, accel)
         accel = jnp.where(state.active, accel, 0.0)
         state = integrate(state.replace(pi=pi), accel, params.dt)
-        state = apply_boundaries(self.network, params, state)
+        state = apply_boundaries(self.network, params, state,
+                                 controllers.controller_id(self.av_controller))
         if self.network.num_lanes > 1 and self.lane_changes:
             state = lane_change.change_lanes(self.accel_fn, self.network, params, state)
         return update_leaders(self.network, params.road, state)
@@ -166,13 +172,15 @@ def integrate(state: TrafficState, accel, dt) -> TrafficState:
     )
 
 
-def apply_boundaries(network: Network, params: SimParams, state: TrafficState) -> TrafficState:
-    """Wrap positions on a ring; outflow and inflow on an open road; nothing for a platoon."""
+def apply_boundaries(network: Network, params: SimParams, state: TrafficState,
+                     av_controller: int = controllers.HUMAN_DRIVEN) -> TrafficState:
+    """Wrap positions on a ring; outflow and inflow on an open road (inflow AVs get controller
+    ``av_controller``, an index into ``controllers.CONTROLLERS``); nothing for a platoon."""
     road = params.road
     if network.topology == "ring":
         return state.replace(position=jnp.mod(state.position, road.length))
     if network.topology == "open":
-        return apply_inflow(params, apply_outflow(road, state))
+        return apply_inflow(params, apply_outflow(road, state), av_controller)
     return state
 
 
@@ -186,15 +194,27 @@ def apply_outflow(road: RoadParams, state: TrafficState) -> TrafficState:
     )
 
 
-def apply_inflow(params: SimParams, state: TrafficState) -> TrafficState:
+def inflow_is_av(k, fraction):
+    """Whether the k-th inflow vehicle (k = 1, 2, ...) is an AV for AV share ``fraction``: when
+    floor(k p + eps) > floor((k - 1) p + eps), eps = ``AV_COUNT_SLACK``. For p = 1/m that is
+    every m-th vehicle (1 in 25: k = 25, 50, ...); otherwise AVs are spread as evenly as
+    possible, floor(k p) of the first k. The slack absorbs float32 rounding of k p (without it
+    p = 1/41 made vehicle 42 the first AV)."""
+    k = jnp.asarray(k, jnp.float32)
+    return (jnp.floor(k * fraction + AV_COUNT_SLACK)
+            > jnp.floor((k - 1.0) * fraction + AV_COUNT_SLACK))
+
+
+def apply_inflow(params: SimParams, state: TrafficState,
+                 av_controller: int = controllers.HUMAN_DRIVEN) -> TrafficState:
     """Insert at most one vehicle at x = 0 when the inflow owes one, the next slot is free and the
     gap to the last vehicle is at least ``insert_min_gap + insert_headway * inflow_speed``.
 
     Inflow vehicles are evenly spaced in time (rate veh/h). Vehicles that cannot enter (road full
     at the entry, or no free slot) stay owed and enter as soon as there is room, as SUMO's
-    delayed insertions do; ``inflow_credit`` is that backlog. The k-th vehicle is an AV when
-    floor(k p) > floor((k - 1) p) for AV fraction p. They take the driver parameters
-    ``params.human``.
+    delayed insertions do; ``inflow_credit`` is that backlog. Whether the k-th vehicle is an AV:
+    ``inflow_is_av``; an AV is driven by ``av_controller``, a human by the human model. They
+    take the driver parameters ``params.human``.
     """
     road, n = params.road, state.num_slots
     credit = state.inflow_credit + road.inflow_rate / 3600.0 * params.dt
@@ -204,9 +224,9 @@ def apply_inflow(params: SimParams, state: TrafficState) -> TrafficState:
     room = tail_gap >= road.insert_min_gap + road.insert_headway * road.inflow_speed
     insert = (credit >= 1.0) & ~state.active[slot] & room
     is_new = insert & (jnp.arange(n) == slot)
-    k = state.num_inserted + 1
-    p = road.inflow_av_fraction
-    kind = jnp.where(jnp.floor(k * p) > jnp.floor((k - 1) * p), AV, HUMAN)
+    is_av = inflow_is_av(state.num_inserted + 1, road.inflow_av_fraction)
+    kind = jnp.where(is_av, AV, HUMAN)
+    controller = jnp.where(is_av, av_controller, controllers.HUMAN_DRIVEN)
 
     def put(old, new):
         return jnp.where(is_new, jnp.asarray(new, old.dtype), old)
@@ -217,6 +237,7 @@ def apply_inflow(params: SimParams, state: TrafficState) -> TrafficState:
         accel=put(state.accel, 0.0),
         active=state.active | is_new,
         kind=put(state.kind, kind),
+        controller=put(state.controller, controller),
         driver=jax.tree.map(put, state.driver, params.human),
         num_inserted=state.num_inserted + insert.astype(jnp.int32),
         inflow_credit=credit - insert.astype(credit.dtype),
