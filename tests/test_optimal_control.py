@@ -17,6 +17,7 @@ from trafjax.validation import ValidationError, validate
 
 DT = 0.1
 DURATION = 40.0  # s
+STEPS = 400
 
 
 def synthetic_drive():
@@ -33,7 +34,7 @@ def synthetic_drive():
 def problem():
     scenario, params = scenarios.platoon(synthetic_drive(), num_vehicles=10, num_av=2)
     params = params.replace(av_accel_min=-3.0, av_accel_max=1.5)  # the Ch. 6 expert's bounds
-    return oc.platoon_problem(scenario, params, DURATION)
+    return oc.platoon_problem(scenario, params, STEPS)
 
 
 CONFIG = oc.BoundConfig(knot_steps=10, chunk_knots=5, iterations=15, learning_rate=0.1,
@@ -60,7 +61,7 @@ def test_baseline_sums_match_the_simulators_rollout(problem, baseline):
     expected = energy.mpg(energy.RAV4_V2, frames.speed, frames.accel, DT)
     assert float(oc.mpg_all(baseline)) == pytest.approx(float(expected), rel=1e-5)
     np.testing.assert_allclose(baseline.meters, jnp.sum(frames.speed, 0) * DT, rtol=1e-5)
-    slots = problem.av_slots
+    slots = np.asarray(problem.av_slots)
     np.testing.assert_allclose(baseline.av_position[-1], frames.position[-1, slots], rtol=1e-6)
     assert int(baseline.collisions) == 0
 
@@ -69,21 +70,21 @@ def test_tracking_the_baselines_speeds_reproduces_it(problem, baseline):
     """The AVs tracking their own baseline speeds (1 s knots) stay within centimetres of it; the
     fuel differs by about 1% (holding each acceleration over 1 s rounds off the humans' sharpest
     braking in this drive's 2.4 m/s^2 slowdown)."""
-    plan = oc.initial_plan(problem, baseline)
-    totals = oc.rollout_totals(problem, CONFIG, BOUND, plan, baseline.av_position)
-    assert float(totals.max_lag) < 0.5
+    plan = oc.initial_plan(problem, baseline.av_speed)
+    totals = oc.rollout_totals(problem, CONFIG, BOUND, plan)
+    assert abs(oc.summary(totals, problem, CONFIG, baseline)["max_lag_m"]) < 0.5
     assert float(oc.mpg_all(totals)) == pytest.approx(float(oc.mpg_all(baseline)), rel=2e-2)
 
 
 def test_gradient_matches_a_finite_difference(problem, baseline):
-    plan = oc.initial_plan(problem, baseline)
+    plan = oc.initial_plan(problem, baseline.av_speed)
     # a smooth direction (one slow oscillation per AV), so that the perturbed plans stay inside
     # the acceleration bounds and away from the kinks of the fuel floor
     t = jnp.linspace(0.0, 1.0, plan.shape[0])[:, None]
     direction = jnp.sin(2 * jnp.pi * t + jnp.arange(plan.shape[1]))
 
     def value(p):
-        return oc.objective(oc.rollout_totals(problem, CONFIG, BOUND, p, baseline.av_position),
+        return oc.objective(oc.rollout_totals(problem, CONFIG, BOUND, p), baseline, problem,
                             BOUND)
 
     grad = jax.jit(jax.grad(value))(plan)
@@ -94,7 +95,7 @@ def test_gradient_matches_a_finite_difference(problem, baseline):
     assert float(ad) == pytest.approx(float(fd), rel=2e-2)
     no_remat = dataclasses.replace(CONFIG, remat=False)
     grad_plain = jax.jit(jax.grad(lambda p: oc.objective(oc.rollout_totals(
-        problem, no_remat, BOUND, p, baseline.av_position), BOUND)))(plan)
+        problem, no_remat, BOUND, p), baseline, problem, BOUND)))(plan)
     np.testing.assert_allclose(grad, grad_plain, rtol=1e-4, atol=1e-7)
 
 
@@ -102,23 +103,23 @@ def test_descent_lowers_fuel_without_overlap_and_keeps_the_distance(problem):
     bound = oc.optimise(problem, CONFIG, BOUND)
     first, last = bound.history[0], bound.history[-1]
     assert np.all(np.isfinite(bound.history))
-    assert float(oc.objective(bound.optimal, BOUND)) < float(first) - 1e-3
-    assert float(last) < float(first)
+    assert float(last) < float(first) - 1e-3
+    assert float(oc.mpg_all(bound.optimal)) > float(oc.mpg_all(bound.initial))
     assert float(oc.mpg_all(bound.optimal)) > float(oc.mpg_all(bound.baseline))
-    result = oc.summary(bound.optimal, problem)
+    result = oc.summary(bound.optimal, problem, CONFIG, bound.baseline)
     assert result["collisions"] == 0 and result["min_gap_m"] > 0.0
-    assert result["max_lag_m"] <= BOUND.max_lag + 1.0
-    base = oc.summary(bound.baseline, problem)
-    assert result["distance_km"] >= base["distance_km"] - (BOUND.max_lag + 1.0) / 1000.0
+    assert result["distance_deficit_m"] <= BOUND.max_lag + 0.5
 
 
 def test_refuses_a_noisy_or_a_ring_scenario():
     scenario, params = scenarios.platoon(synthetic_drive(), num_vehicles=10, num_av=2,
                                          noise=0.2)
     with pytest.raises(ValidationError, match="noise"):
-        oc.platoon_problem(scenario, params, DURATION)
+        oc.platoon_problem(scenario, params, STEPS)
     ring, ring_params = scenarios.ring(5, num_av=1, noise=0.0)
     with pytest.raises(ValidationError, match="platoon"):
-        oc.platoon_problem(ring, ring_params, DURATION)
+        oc.platoon_problem(ring, ring_params, STEPS)
+    with pytest.raises(ValidationError, match="av_slots"):
+        oc.platoon_problem(scenario, params.replace(noise=0.0), STEPS, av_slots=[10])
     with pytest.raises(ValidationError, match="knot_steps"):
         validate(oc.BoundConfig(knot_steps=0))

@@ -20,11 +20,14 @@ Objective, minimised: ``-log(MPG of all vehicles)`` plus two quadratic penalties
   headways, the limits the Ch. 6 expert's safety filter keeps). The simulator's failsafe stays on
   as a hard guard, so no iterate can overlap; where it binds the gradient of the plan is zero,
   which is why the penalty keeps the AVs away from it.
-- **distance**: each AV's lag behind its own position in the all-human baseline beyond
-  ``max_lag`` (m), at every knot. Slower driving burns less fuel per mile (the RAV4 fit is most
-  economical near 14 m/s), so without it "drive slowly" would be the optimum; with it the AVs
-  travel at most ``max_lag`` less than the humans did, which is what makes the bound comparable
-  to Table 6.4's rows (the expert loses 0.6% of ~13.5 km, about 90 m).
+- **distance**: the AVs' mean distance travelled (Table 6.4's distance column) short of the
+  all-human baseline's by more than ``max_lag`` (m). Slower driving burns less fuel per mile
+  (the RAV4 fit is most economical near 14 m/s), so without it "drive slowly" would be the
+  optimum; with it the AVs travel at most about ``max_lag`` less than the humans did, which is
+  what makes the bound comparable to Table 6.4's rows (the thesis's expert loses 0.6% of
+  ~13.5 km, about 90 m). Only the end counts, not the way there: on the I-24 drives the
+  expert itself falls up to a kilometre behind the humans mid-drive to absorb waves, and
+  catches up by the end.
 
 The rollout is a scan over chunks of ``chunk_knots`` knots, each chunk under ``jax.checkpoint``,
 so the backward pass stores one state per chunk and recomputes the chunk's steps.
@@ -44,7 +47,7 @@ from flax import struct
 from trafjax.rl.optim import gradient_step
 from trafjax.sim import energy, models
 from trafjax.sim.scenarios import Scenario
-from trafjax.sim.state import TrafficState
+from trafjax.sim.state import AV, HUMAN, TrafficState
 from trafjax.sim.step import SimParams
 from trafjax.validation import (
     NON_NEGATIVE,
@@ -78,7 +81,7 @@ class BoundConfig(Validated):
 class BoundParams(Validated):
     """Traced constraint constants of the bound."""
 
-    max_lag: float = checked(100.0, NON_NEGATIVE, "m")  # allowed lag behind the human baseline
+    max_lag: float = checked(100.0, NON_NEGATIVE, "m")  # allowed shortfall of the AVs' distance
     lag_weight: float = checked(1e-2, NON_NEGATIVE, "1/m^2")
     s_min: float = checked(2.0, NON_NEGATIVE, "m")  # minimum safe gap: IDM's jam distance s0
     h_min: float = checked(0.5, NON_NEGATIVE, "s")  # minimum safe time headway (Table 6.2)
@@ -87,16 +90,13 @@ class BoundParams(Validated):
 
 class Platoon(NamedTuple):
     """A drive to optimise on: the scenario (AVs on external control), its deterministic params,
-    the initial state and the horizon ``num_steps`` (the drive's duration / dt)."""
+    the initial state, the horizon ``num_steps`` and the AV slots (static)."""
 
     scenario: Scenario
     params: SimParams
     state: TrafficState
     num_steps: int
-
-    @property
-    def av_slots(self) -> np.ndarray:
-        return np.flatnonzero(self.scenario.av_mask())
+    av_slots: tuple[int, ...]
 
 
 @struct.dataclass
@@ -108,26 +108,34 @@ class Totals:
     av_position: jnp.ndarray  # (K, A) m, AV front positions at the end of each knot interval
     av_speed: jnp.ndarray  # (K, A) m/s, AV speeds there
     gap_penalty: jnp.ndarray  # () m^2, mean over AV steps of relu(s_min + h_min v - gap)^2
-    lag_penalty: jnp.ndarray  # () m^2, mean over AV knots of relu(lag - max_lag)^2
-    max_lag: jnp.ndarray  # () m, the largest AV lag behind the reference (-inf without one)
     min_gap: jnp.ndarray  # () m, the smallest gap of any vehicle at any step
     min_av_headway: jnp.ndarray  # () s, the smallest AV time headway gap / v (v > 1 m/s)
     collisions: jnp.ndarray  # () int, vehicle-steps with a negative gap
 
 
-def platoon_problem(scenario: Scenario, params: SimParams, duration: float) -> Platoon:
-    """Check and set up a drive of ``duration`` seconds: external AVs, the failsafe on, no noise
-    (``ValidationError`` otherwise: the bound is defined for the deterministic platoon)."""
+def platoon_problem(scenario: Scenario, params: SimParams, num_steps: int,
+                    av_slots=None) -> Platoon:
+    """Check and set up a drive of ``num_steps`` steps: external AVs in ``av_slots`` (default:
+    the scenario's ``av_mask``), the failsafe on, no noise (``ValidationError`` otherwise: the
+    bound is defined for the deterministic platoon)."""
     scenario.check_params(params)
-    if scenario.sim.network.topology != "platoon" or scenario.num_av < 1:
-        raise ValidationError("the optimal-control bound needs a platoon with at least one AV")
+    if scenario.sim.network.topology != "platoon":
+        raise ValidationError("the optimal-control bound needs a platoon scenario")
     if float(params.noise) != 0.0:
         raise ValidationError(f"noise = {float(params.noise):g}: the bound needs noise = 0 "
                               "(a deterministic rollout)")
+    slots = np.flatnonzero(scenario.av_mask()) if av_slots is None else np.asarray(av_slots)
+    if slots.size < 1 or not np.all((slots >= 0) & (slots < scenario.num_slots)):
+        raise ValidationError(f"av_slots = {slots.tolist()}: needs at least one slot in "
+                              f"[0, {scenario.num_slots})")
+    if not (isinstance(num_steps, int) and num_steps >= 1):
+        raise ValidationError(f"num_steps = {num_steps}: must be an integer >= 1")
     scenario = scenario.replace(sim=scenario.sim.replace(av_controller="external",
                                                          av_failsafe=True))
-    num_steps = int(round(float(duration) / float(params.dt)))
-    return Platoon(scenario, params, scenario.init(params), num_steps)
+    state = scenario.init(params)
+    is_av = jnp.zeros(scenario.num_slots, bool).at[slots].set(True)
+    state = state.replace(kind=jnp.where(is_av, AV, HUMAN).astype(jnp.int32))
+    return Platoon(scenario, params, state, num_steps, tuple(int(i) for i in slots))
 
 
 def num_knots(problem: Platoon, config: BoundConfig) -> int:
@@ -137,55 +145,46 @@ def num_knots(problem: Platoon, config: BoundConfig) -> int:
     return -(-problem.num_steps // per_chunk) * config.chunk_knots
 
 
-def rollout_totals(problem: Platoon, config: BoundConfig, bound: BoundParams, plan,
-                   reference=None, human: bool = False) -> Totals:
+def rollout_totals(problem: Platoon, config: BoundConfig, bound: BoundParams, plan=None,
+                   human: bool = False) -> Totals:
     """Simulate the drive with the AVs tracking ``plan`` ((K + 1, A) m/s at the knot times) and
-    sum fuel, distance and the penalties. ``reference``: (K, A) AV positions the lag is measured
-    against (None: no lag). ``human``: every AV drives as a human (the baseline; ``plan`` unused).
-    """
+    sum fuel, distance and the safety penalty. ``human``: every AV drives as a human (the
+    baseline; ``plan`` unused)."""
     validate(config)
     sim = problem.scenario.sim.replace(av_controller="human") if human else problem.scenario.sim
-    params, slots, n_k = problem.params, problem.av_slots, num_knots(problem, config)
+    params, slots, n_k = problem.params, np.asarray(problem.av_slots), num_knots(problem, config)
     dt, per = params.dt, config.knot_steps
     key = jax.random.PRNGKey(0)  # unused: noise is 0
-    ref = jnp.full((n_k, len(slots)), -jnp.inf) if reference is None else reference
     plan = jnp.zeros((n_k + 1, len(slots))) if plan is None else plan
 
     def substep(carry, j):
         state, acc, v_from, v_to, k = carry
         target = v_from + (v_to - v_from) * (j + 1) / per
-        v_av = state.speed[slots]
-        accel_av = models.speed_to_accel(target, v_av, dt, params.av_accel_min,
+        accel_av = models.speed_to_accel(target, state.speed[slots], dt, params.av_accel_min,
                                          params.av_accel_max)
         state = sim.step(params, state, key, jnp.zeros_like(state.speed).at[slots].set(accel_av))
-        counted = (k * per + j < problem.num_steps).astype(jnp.float32)
+        counted = k * per + j < problem.num_steps
+        weight = counted.astype(jnp.float32)
         v, gap = state.speed[slots], state.gap[slots]
         short = jnp.maximum(bound.s_min + bound.h_min * v - gap, 0.0)
         headway = jnp.where(v > 1.0, gap / jnp.maximum(v, 1.0), jnp.inf)
         acc = dict(
-            acc,
-            gallons=acc["gallons"] + counted * energy.gallons_per_hour(
+            gallons=acc["gallons"] + weight * energy.gallons_per_hour(
                 FUEL, state.speed, state.accel) * dt / 3600.0,
-            meters=acc["meters"] + counted * state.speed * dt,
-            gap_penalty=acc["gap_penalty"] + counted * jnp.sum(short**2),
-            min_gap=jnp.minimum(acc["min_gap"], jnp.where(counted > 0, jnp.min(state.gap),
-                                                          jnp.inf)),
+            meters=acc["meters"] + weight * state.speed * dt,
+            gap_penalty=acc["gap_penalty"] + weight * jnp.sum(short**2),
+            min_gap=jnp.minimum(acc["min_gap"], jnp.where(counted, jnp.min(state.gap), jnp.inf)),
             min_av_headway=jnp.minimum(acc["min_av_headway"],
-                                       jnp.where(counted > 0, jnp.min(headway), jnp.inf)),
-            collisions=acc["collisions"] + (counted > 0) * jnp.sum(state.collided),
+                                       jnp.where(counted, jnp.min(headway), jnp.inf)),
+            collisions=acc["collisions"] + counted * jnp.sum(state.collided),
         )
         return (state, acc, v_from, v_to, k), None
 
     def knot(carry, inputs):
         state, acc = carry
-        k, v_from, v_to, x_ref = inputs
+        k, v_from, v_to = inputs
         (state, acc, *_), _ = jax.lax.scan(substep, (state, acc, v_from, v_to, k),
                                            jnp.arange(per))
-        counted = ((k + 1) * per <= problem.num_steps)
-        lag = jnp.where(counted, x_ref - state.position[slots], -jnp.inf)
-        acc = dict(acc, lag_penalty=acc["lag_penalty"]
-                   + jnp.sum(jnp.maximum(lag - bound.max_lag, 0.0) ** 2),
-                   max_lag=jnp.maximum(acc["max_lag"], jnp.max(lag)))
         return (state, acc), (state.position[slots], state.speed[slots])
 
     def chunk(carry, inputs):
@@ -195,14 +194,12 @@ def rollout_totals(problem: Platoon, config: BoundConfig, bound: BoundParams, pl
         chunk = jax.checkpoint(chunk)
     n = problem.scenario.num_slots
     acc = dict(gallons=jnp.zeros(n), meters=jnp.zeros(n), gap_penalty=jnp.zeros(()),
-               lag_penalty=jnp.zeros(()), max_lag=jnp.full((), -jnp.inf),
                min_gap=jnp.full((), jnp.inf), min_av_headway=jnp.full((), jnp.inf),
                collisions=jnp.zeros((), jnp.int32))
-    inputs = (jnp.arange(n_k), plan[:-1], plan[1:], ref)
+    inputs = (jnp.arange(n_k), plan[:-1], plan[1:])
     chunked = jax.tree.map(lambda x: x.reshape(-1, config.chunk_knots, *x.shape[1:]), inputs)
     (_, acc), (position, speed) = jax.lax.scan(chunk, (problem.state, acc), chunked)
     acc["gap_penalty"] = acc["gap_penalty"] / (problem.num_steps * len(slots))
-    acc["lag_penalty"] = acc["lag_penalty"] / (problem.num_steps // per * len(slots))
     return Totals(av_position=position.reshape(n_k, -1), av_speed=speed.reshape(n_k, -1), **acc)
 
 
@@ -211,27 +208,38 @@ def mpg_all(totals: Totals):
     return jnp.sum(totals.meters) / energy.METERS_PER_MILE / jnp.sum(totals.gallons)
 
 
-def objective(totals: Totals, bound: BoundParams):
-    """-log(MPG of all) + the weighted safety and distance penalties."""
+def distance_deficit(totals: Totals, baseline: Totals, problem: Platoon):
+    """How much less the AVs travelled than in ``baseline`` (m, mean over the AV slots: Table
+    6.4's distance column)."""
+    slots = np.asarray(problem.av_slots)
+    return jnp.mean(baseline.meters[slots]) - jnp.mean(totals.meters[slots])
+
+
+def objective(totals: Totals, baseline: Totals, problem: Platoon, bound: BoundParams):
+    """-log(MPG of all) + the weighted safety penalty + the weighted squared distance deficit
+    beyond ``max_lag``."""
+    excess = jnp.maximum(distance_deficit(totals, baseline, problem) - bound.max_lag, 0.0)
     return (-jnp.log(mpg_all(totals)) + bound.gap_weight * totals.gap_penalty
-            + bound.lag_weight * totals.lag_penalty)
+            + bound.lag_weight * excess**2)
 
 
 class Bound(NamedTuple):
     """The result of ``optimise``: the baseline, the optimised plan, and the history."""
 
     baseline: Totals  # every AV driving as a human
-    initial: Totals  # the AVs tracking the baseline's own speeds (iteration 0)
+    initial: Totals  # the AVs tracking the starting plan (iteration 0)
     optimal: Totals  # the AVs tracking the optimised plan
     plan: jnp.ndarray  # (K + 1, A) m/s
     history: jnp.ndarray  # (iterations,) objective per step
-    start_window: int  # the moving-average window of the starting plan (knots)
+    start: str  # which starting plan won: "average W s" or "given i"
 
 
-def initial_plan(problem: Platoon, baseline: Totals) -> jnp.ndarray:
-    """(K + 1, A): the AVs' own speeds in the baseline at the knot times."""
-    v0 = problem.state.speed[problem.av_slots]
-    return jnp.concatenate([v0[None], baseline.av_speed], axis=0)
+def initial_plan(problem: Platoon, av_speed) -> jnp.ndarray:
+    """(K + 1, A) knot speeds from the AVs' speeds at the end of each knot interval ((K', A),
+    e.g. ``Totals.av_speed`` or a recorded controller's): the initial speed first, the ends
+    padded with the last value (or cut) to K = ``av_speed``'s own length."""
+    v0 = problem.state.speed[np.asarray(problem.av_slots)]
+    return jnp.concatenate([v0[None], jnp.asarray(av_speed)], axis=0)
 
 
 def smoothed(plan, window: int):
@@ -244,23 +252,25 @@ def smoothed(plan, window: int):
 
 
 def optimise(problem: Platoon, config: BoundConfig | None = None,
-             bound: BoundParams | None = None) -> Bound:
-    """Adam (cosine-decayed step) on the knot speeds, from the best of the smoothed baseline
-    plans (``start_windows``); the whole descent is one compiled scan. Defaults: ``BoundConfig()``
-    and ``BoundParams()``."""
+             bound: BoundParams | None = None, starts: tuple = ()) -> Bound:
+    """Adam (cosine-decayed step) on the knot speeds. The descent starts from the best (lowest
+    objective) of the baseline's speeds averaged over each of ``config.start_windows`` and the
+    given ``starts`` ((K + 1, A) plans, e.g. a controller's recorded speeds: the bound is then
+    at least as good as that controller, up to the knot grid). One compiled scan. Defaults:
+    ``BoundConfig()`` and ``BoundParams()``."""
     config = BoundConfig() if config is None else config
     bound = BoundParams() if bound is None else bound
     validate(config)
     validate(bound)
-    baseline = jax.jit(lambda: rollout_totals(problem, config, bound, None, human=True))()
-    reference = baseline.av_position
+    baseline = jax.jit(lambda: rollout_totals(problem, config, bound, human=True))()
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.iterations,
                                            config.final_learning_rate / config.learning_rate)
     tx = optax.adam(schedule)
-    evaluate = jax.jit(lambda plan: rollout_totals(problem, config, bound, plan, reference))
+    evaluate = jax.jit(lambda plan: rollout_totals(problem, config, bound, plan))
 
     def loss(plan):
-        return objective(rollout_totals(problem, config, bound, plan, reference), bound), None
+        return objective(rollout_totals(problem, config, bound, plan), baseline, problem,
+                         bound), None
 
     def descend(plan):
         def step(carry, _):
@@ -272,26 +282,39 @@ def optimise(problem: Platoon, config: BoundConfig | None = None,
                                           config.iterations)
         return plan, history
 
-    starts = [smoothed(initial_plan(problem, baseline), w) for w in config.start_windows]
-    values = [float(objective(evaluate(p), bound)) for p in starts]
-    best = int(np.argmin(values))
-    plan, history = jax.jit(descend)(starts[best])
-    return Bound(baseline, evaluate(starts[best]), evaluate(plan), plan, history,
-                 config.start_windows[best])
+    own = initial_plan(problem, baseline.av_speed)
+    dt_knot = config.knot_steps * float(problem.params.dt)
+    candidates = {f"average {w * dt_knot:g} s": smoothed(own, w) for w in config.start_windows}
+    candidates.update({f"given {i}": jnp.asarray(p) for i, p in enumerate(starts)})
+    for name, plan in candidates.items():
+        if plan.shape != own.shape:
+            raise ValidationError(f"starting plan {name}: shape {plan.shape}, needs {own.shape}")
+    values = {name: float(objective(evaluate(p), baseline, problem, bound))
+              for name, p in candidates.items()}
+    start = min(values, key=values.get)
+    plan, history = jax.jit(descend)(candidates[start])
+    return Bound(baseline, evaluate(candidates[start]), evaluate(plan), plan, history, start)
 
 
-def summary(totals: Totals, problem: Platoon) -> dict:
+def summary(totals: Totals, problem: Platoon, config: BoundConfig,
+            baseline: Totals | None = None) -> dict:
     """Table 6.4's columns (distance travelled by the AVs, km; MPG of the AVs and of all) and
-    the safety checks, as Python numbers."""
-    slots = problem.av_slots
+    the safety checks, as Python numbers; with ``baseline``, also the AVs' largest lag behind
+    their own baseline positions (at whole knots) and their mean distance deficit."""
+    slots = np.asarray(problem.av_slots)
     av_miles = jnp.sum(totals.meters[slots]) / energy.METERS_PER_MILE
-    return {
+    out = {
         "distance_km": float(jnp.mean(totals.meters[slots]) / 1000.0),
         "distance_all_km": float(jnp.mean(totals.meters) / 1000.0),
         "mpg_av": float(av_miles / jnp.sum(totals.gallons[slots])),
         "mpg_all": float(mpg_all(totals)),
         "min_gap_m": float(totals.min_gap),
         "min_av_headway_s": float(totals.min_av_headway),
-        "max_lag_m": float(totals.max_lag),
         "collisions": int(totals.collisions),
     }
+    if baseline is not None:
+        whole = problem.num_steps // config.knot_steps
+        lag = baseline.av_position[:whole] - totals.av_position[:whole]
+        out["max_lag_m"] = float(jnp.max(lag))
+        out["distance_deficit_m"] = float(distance_deficit(totals, baseline, problem))
+    return out
