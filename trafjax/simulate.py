@@ -2,6 +2,7 @@
 
     python -m trafjax.simulate --scenario ring --length 260 --vehicles 22 --steps 3000 --seed 0 \
         --out runs/ring260
+    python -m trafjax.simulate --scenario multilane_ring --lanes 3 --out runs/multilane
 
 Writes ``trajectory.npz`` (``time`` (T,), ``position``, ``speed``, ``accel``, ``lane``, ``active``,
 ``kind`` (T, N)), ``timespace.png``, ``speed.png`` and ``metrics.json`` into ``--out``, and prints
@@ -37,11 +38,15 @@ MAX_SEED = 2**31
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m trafjax.simulate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", choices=("ring", "open_road", "platoon"), default="ring")
+    p.add_argument("--scenario", choices=("ring", "multilane_ring", "open_road", "platoon"),
+                   default="ring")
     p.add_argument("--length", type=float, default=None,
-                   help="ring circumference or road length, m (ring 260, open road 2800)")
+                   help="ring circumference or road length, m (ring 260, multilane ring 1000, "
+                        "open road 2800)")
     p.add_argument("--vehicles", type=int, default=None,
-                   help="vehicles on the ring / platoon, slots on the open road (22 / 250 / 200)")
+                   help="vehicles on the ring / platoon, slots on the open road (22, multilane "
+                        "ring 66 / 250 / 200)")
+    p.add_argument("--lanes", type=int, default=3, help="lanes of the multilane ring")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dt", type=float, default=None, help="s (ring and platoon 0.1, open road 0.4)")
@@ -80,6 +85,10 @@ def build_scenario(args):
     if args.scenario == "ring":
         scenario, params = scenarios.ring(given(args.vehicles, 22), args.num_av,
                                           given(args.length, 260.0), **extra, **sim_opts)
+    elif args.scenario == "multilane_ring":
+        scenario, params = scenarios.multilane_ring(given(args.vehicles, 66), args.lanes,
+                                                    given(args.length, 1000.0), args.num_av,
+                                                    **extra, **sim_opts)
     elif args.scenario == "open_road":
         sim_opts["av_controller"] = args.av_controller if args.av_fraction else "human"
         scenario, params = scenarios.open_road(given(args.vehicles, 200),
@@ -115,7 +124,8 @@ def check_arguments(args) -> None:
 def with_av_speed(scenario, params, av_speed):
     """Set FollowerStopper's U: given, or the ring's uniform-flow speed, or Flow's 15 m/s."""
     if av_speed is None and scenario.sim.network.topology == "ring":
-        gap = params.road.length / scenario.num_slots - scenarios.VEHICLE_LENGTH
+        per_lane = scenario.num_slots / scenario.sim.network.num_lanes
+        gap = params.road.length / per_lane - scenarios.VEHICLE_LENGTH
         av_speed = models.equilibrium_speed(scenario.sim.accel_fn, params.human, jnp.float32(gap))
     if av_speed is None:
         return params
@@ -135,6 +145,7 @@ def summarize(frames, params, scenario, x_count) -> dict:
         "throughput_veh_per_h": metrics.throughput(frames.position, act, x_count, dt, ring_length),
         "collisions": jnp.sum(frames.collided),
         "min_speed": jnp.min(jnp.where(act, frames.speed, jnp.inf)),
+        "lane_changes_per_vehicle_hour": metrics.lane_change_rate(frames.lane, act, dt),
     }
     result = {k: float(v) for k, v in out.items()}
     result["numerically_invalid"] = bool(jnp.any(frames.invalid))
@@ -148,7 +159,7 @@ def write_outputs(out: Path, frames, params, scenario_name: str, result: dict) -
               ("time", "position", "speed", "accel", "lane", "active", "kind")}
     with atomic_path(out / "trajectory.npz") as tmp:
         np.savez_compressed(tmp, **arrays)
-    ring_length = float(params.road.length) if scenario_name == "ring" else None
+    ring_length = float(params.road.length) if scenario_name.endswith("ring") else None
     title = f"{scenario_name}: mean speed {result['mean_speed']:.2f} m/s"
     plot.time_space_diagram(arrays["time"], arrays["position"], arrays["speed"], arrays["active"],
                             ring_length=ring_length, title=title, path=out / "timespace.png")

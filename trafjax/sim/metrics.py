@@ -43,3 +43,12 @@ def throughput(position, active, x, dt, ring_length=None):
         crossed &= moved > 0
     count = jnp.sum(crossed & both)
     return count / ((position.shape[0] - 1) * dt) * 3600.0
+
+
+def lane_change_rate(lane, active, dt):
+    """Lane changes per vehicle-hour: steps where an active slot's lane differs from the step
+    before (the slot active in both), over the active vehicle-hours."""
+    both = active[:-1] & active[1:]
+    changes = jnp.sum((lane[1:] != lane[:-1]) & both)
+    hours = jnp.sum(active) * dt / 3600.0
+    return changes / jnp.maximum(hours, 1e-9)
