@@ -66,6 +66,15 @@ def test_baseline_sums_match_the_simulators_rollout(problem, baseline):
     assert int(baseline.collisions) == 0
 
 
+def test_av_slots_are_driven_by_the_plan():
+    """AVs in slots the scenario itself has no AVs in (``av_slots``) still follow the plan."""
+    scenario, params = scenarios.platoon(synthetic_drive(), num_vehicles=10, num_av=0)
+    problem = oc.platoon_problem(scenario, params, STEPS, av_slots=(9, 4))
+    config = dataclasses.replace(CONFIG, knot_steps=10, chunk_knots=40)
+    totals = oc.rollout_totals(problem, config, BOUND, jnp.full((41, 2), 15.0))
+    np.testing.assert_allclose(totals.av_speed[-1], 15.0, atol=1e-3)
+
+
 def test_tracking_the_baselines_speeds_reproduces_it(problem, baseline):
     """The AVs tracking their own baseline speeds (1 s knots) stay within centimetres of it; the
     fuel differs by about 1% (holding each acceleration over 1 s rounds off the humans' sharpest

@@ -45,7 +45,7 @@ import optax
 from flax import struct
 
 from trafjax.rl.optim import gradient_step
-from trafjax.sim import energy, models
+from trafjax.sim import controllers, energy, models
 from trafjax.sim.scenarios import Scenario
 from trafjax.sim.state import AV, HUMAN, TrafficState
 from trafjax.sim.step import SimParams
@@ -134,7 +134,10 @@ def platoon_problem(scenario: Scenario, params: SimParams, num_steps: int,
                                                          av_failsafe=True))
     state = scenario.init(params)
     is_av = jnp.zeros(scenario.num_slots, bool).at[slots].set(True)
-    state = state.replace(kind=jnp.where(is_av, AV, HUMAN).astype(jnp.int32))
+    state = state.replace(
+        kind=jnp.where(is_av, AV, HUMAN).astype(jnp.int32),
+        controller=jnp.where(is_av, controllers.EXTERNAL, controllers.HUMAN_DRIVEN
+                             ).astype(jnp.int32))
     return Platoon(scenario, params, state, num_steps, tuple(int(i) for i in slots))
 
 
