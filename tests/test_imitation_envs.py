@@ -167,3 +167,41 @@ def test_evaluate_platoon_bad_drive_exits_2(problem, drive, tmp_path, capsys):
                         "--controller", controller, "--json"])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+TINY_DAGGER = """
+algorithm = "imitation"
+env = "platoon-imitation-v0"
+seeds = 2
+[env_options]
+drive = "{drive}"
+num_vehicles = 50
+num_av = 2
+[config]
+variant = "dagger"
+num_iterations = 2
+expert_rollouts = 1
+updates_per_iter = 20
+batch_size = 16
+sample_every = 10
+buffer_size = 1000
+hidden = [8]
+"""
+"""DAgger on a 50-vehicle platoon behind the test's one-minute drive, 2 seeds, 2 iterations."""
+
+
+def test_evaluate_platoon_run_folder(drive, tmp_path, capsys):
+    from trafjax import train
+
+    exp = tmp_path / "tiny_dagger.toml"
+    exp.write_text(TINY_DAGGER.format(drive=drive))
+    run_dir = tmp_path / "run"
+    assert train.main(["--exp", str(exp), "--out", str(run_dir)]) == 0
+    capsys.readouterr()
+    rc = evaluate.main(["--scenario", "platoon", "--trajectory", str(drive),
+                        "--controller", str(run_dir), "--json"])
+    assert rc == 0
+    row = json.loads(capsys.readouterr().out)
+    assert len(row["per_seed"]) == 2 and row["collisions"] == 0
+    assert row["mpg_av"] == pytest.approx(np.mean([r["mpg_av"] for r in row["per_seed"]]))
+    assert 0.0 < row["distance_km"] < 2.5  # a 2-iteration policy: it may lag the leader
