@@ -135,14 +135,17 @@ def test_policy_holds_the_managers_goal_for_a_meta_period():
     assert held[10] != held[0] and held[20] != held[10]  # x moved: the manager's goal changed
 
 
-def test_hierarchy_learns_goal_point_mass():
+@pytest.mark.parametrize("matmul", ["float32", "bfloat16"])
+def test_hierarchy_learns_goal_point_mass(matmul):
     """CHER (every piece: both levels, the cooperative term, the goal-conditioned worker) drives
-    the point mass to the origin: manager and worker learn together from the env reward."""
+    the point mass to the origin: manager and worker learn together from the env reward, with
+    float32 matmuls and with bfloat16 matmul inputs (float32 accumulation)."""
     env = GoalPointMass()
     params = env.default_params()
     config = HierarchyConfig(variant="cher", total_steps=20_000, steps_per_iter=2_000,
                              random_steps=2_000, buffer_size=20_000, gamma=0.95, actor_lr=1e-3,
-                             critic_lr=1e-3, actor_hidden=(64, 64), critic_hidden=(64, 64))
+                             critic_lr=1e-3, actor_hidden=(64, 64), critic_hidden=(64, 64),
+                             matmul=matmul)
     trainer = make_train(config, env, params)
 
     @jax.jit

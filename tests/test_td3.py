@@ -83,14 +83,19 @@ def test_critic_loss_huber_and_squared():
     np.testing.assert_allclose(squared, 2 * (4.5 + 0.125) / 2)
 
 
-def test_td3_learns_point_mass():
+@pytest.mark.parametrize("matmul", ["float32", "bfloat16"])
+def test_td3_learns_point_mass(matmul):
+    """TD3 learns the point mass, with float32 matmuls and with bfloat16 matmul inputs
+    (float32 accumulation, weights and optimiser states): the precision option must not
+    change what is learned."""
     env = PointMass()
     params = env.default_params()
     # Two gradient steps per env step: one per step learns too, but less reliably over seeds
     # in this budget (an early runaway of the unbounded point mass can stall it).
     config = td3.TD3Config(total_steps=20_000, steps_per_iter=2_000, random_steps=2_000,
                            gradient_steps=2, buffer_size=20_000, gamma=0.95, actor_lr=1e-3,
-                           critic_lr=1e-3, actor_hidden=(64, 64), critic_hidden=(64, 64))
+                           critic_lr=1e-3, actor_hidden=(64, 64), critic_hidden=(64, 64),
+                           matmul=matmul)
     trainer = td3.make_train(config, env, params)
 
     @jax.jit

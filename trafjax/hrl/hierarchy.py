@@ -133,6 +133,7 @@ class HierarchyConfig(StepBudget):
     actor_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
     critic_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
     activation: nets.Activation = "relu"
+    matmul: nets.MatmulPrecision = "float32"  # "bfloat16": bf16 matmul inputs, f32 accumulation
 
     def check(self) -> None:
         super().check()
@@ -185,10 +186,7 @@ def make_train(config: HierarchyConfig, env, env_params, frozen_worker=None) -> 
     goals = Goals.of_env(env, env_params, config.relative_goals, config.worker_obs_size)
     act_low, act_high = box_bounds(env.action_space(env_params))
     obs_dim, act_dim = env.observation_space(env_params).shape[0], act_low.shape[0]
-    worker_td3, manager_td3 = (
-        TD3(nets.DeterministicPolicy(config.actor_hidden, n, config.activation),
-            nets.QNet(config.critic_hidden, config.activation), config.huber)
-        for n in (act_dim, goals.dim))
+    worker_td3, manager_td3 = TD3.mlp(act_dim, config), TD3.mlp(goals.dim, config)
     levels = Levels(goals, manager_td3, worker_td3, training_env(env, config.num_envs),
                     env_params, act_low, act_high, config.meta_period, config.normalize_obs)
     sampler = periods.PeriodSampler(goals, config.batch_size, RELABEL[config.variant],

@@ -21,6 +21,28 @@ Activation = Literal["tanh", "relu", "elu"]
 
 ACTIVATIONS: dict[Activation, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "elu": nn.elu}
 
+MatmulPrecision = Literal["float32", "bfloat16"]
+"""How a dense layer multiplies: ``float32`` throughout, or ``bfloat16``: inputs and kernel
+rounded to bfloat16, products accumulated and returned in float32 (weights, biases, activations,
+gradients and optimiser states stay float32). See ``mixed_precision_dot``."""
+
+
+def mixed_precision_dot(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """``lax.dot_general`` on bfloat16-rounded operands with float32 accumulation and output.
+
+    On this project's CPUs (AVX-512 / AMX-BF16) XLA runs such a dot through its bfloat16 kernels
+    when it is canonical (x @ W, the forward pass of a dense layer): about 2-4x the float32 rate
+    at (128, 256) x (256, 256). The transposed dots of the backward pass (g @ W^T, x^T @ g) fall
+    back to float32 kernels, so a full gradient step gains less (``docs/results.md``)."""
+    del preferred_element_type  # always float32
+    return jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16),
+                               dimension_numbers, precision=precision,
+                               preferred_element_type=jnp.float32)
+
+
+DOT_GENERAL: dict[MatmulPrecision, Callable | None] = {"float32": None,
+                                                       "bfloat16": mixed_precision_dot}
+
 
 def orthogonal(scale: float = 1.0):
     """Orthogonal kernel initializer (Saxe et al. 2014), the distribution of flax's
@@ -61,15 +83,17 @@ class MLP(nn.Module):
     activation: Activation = "tanh"
     out_scale: float = 1.0  # orthogonal init gain of the last layer
     dropout_rate: float = 0.0
+    matmul: MatmulPrecision = "float32"
 
     @nn.compact
     def __call__(self, x, deterministic: bool = True):
         act = ACTIVATIONS[self.activation]
+        dot = DOT_GENERAL[self.matmul]
         for h in self.hidden:
-            x = act(nn.Dense(h, kernel_init=orthogonal(np.sqrt(2)))(x))
+            x = act(nn.Dense(h, kernel_init=orthogonal(np.sqrt(2)), dot_general=dot)(x))
             if self.dropout_rate > 0.0:
                 x = nn.Dropout(self.dropout_rate, deterministic=deterministic)(x)
-        return nn.Dense(self.out, kernel_init=orthogonal(self.out_scale))(x)
+        return nn.Dense(self.out, kernel_init=orthogonal(self.out_scale), dot_general=dot)(x)
 
 
 class GaussianPolicy(nn.Module):
@@ -96,10 +120,11 @@ class DeterministicPolicy(nn.Module):
     hidden: Sequence[int]
     act_dim: int
     activation: Activation = "relu"
+    matmul: MatmulPrecision = "float32"
 
     @nn.compact
     def __call__(self, obs):
-        return jnp.tanh(MLP(self.hidden, self.act_dim, self.activation)(obs))
+        return jnp.tanh(MLP(self.hidden, self.act_dim, self.activation, matmul=self.matmul)(obs))
 
 
 class ValueNet(nn.Module):
@@ -118,10 +143,12 @@ class QNet(nn.Module):
 
     hidden: Sequence[int]
     activation: Activation = "relu"
+    matmul: MatmulPrecision = "float32"
 
     @nn.compact
     def __call__(self, obs, action):
-        return MLP(self.hidden, 1, self.activation)(jnp.concatenate([obs, action], -1))[..., 0]
+        x = jnp.concatenate([obs, action], -1)
+        return MLP(self.hidden, 1, self.activation, matmul=self.matmul)(x)[..., 0]
 
 
 def gaussian_log_prob(mean, log_std, x):

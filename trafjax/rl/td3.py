@@ -87,6 +87,7 @@ class TD3Config(StepBudget):
     actor_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
     critic_hidden: tuple[int, ...] = checked((256, 256), POSITIVE_INT, "units")
     activation: nets.Activation = "relu"
+    matmul: nets.MatmulPrecision = "float32"  # "bfloat16": bf16 matmul inputs, f32 accumulation
     normalize_obs: bool = False
 
     def check(self) -> None:
@@ -147,8 +148,7 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
     space = env.action_space(env_params)
     low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
-    td3 = TD3(nets.DeterministicPolicy(config.actor_hidden, act_dim, config.activation),
-              nets.QNet(config.critic_hidden, config.activation), config.huber)
+    td3 = TD3.mlp(act_dim, config)
 
     def norm(stats, obs):
         return stats.normalize(obs) if config.normalize_obs else obs

@@ -116,6 +116,15 @@ class TD3:
     critic_net: nets.QNet
     huber: bool = True
 
+    @classmethod
+    def mlp(cls, act_dim: int, config) -> TD3:
+        """(256, 256)-style MLP actor and critics from a config's ``actor_hidden``,
+        ``critic_hidden``, ``activation``, ``matmul`` and ``huber``, for actions (act_dim,)."""
+        return cls(nets.DeterministicPolicy(config.actor_hidden, act_dim, config.activation,
+                                            config.matmul),
+                   nets.QNet(config.critic_hidden, config.activation, config.matmul),
+                   config.huber)
+
     def init(self, keys, in_dim: int, act_dim: int, actor_lr, critic_lr) -> TD3Learner:
         """Fresh networks for inputs (in_dim,) and actions (act_dim,) from ``keys`` (the actor's
         and the critics' key, e.g. ``jax.random.split(key)``); targets are copies."""
