@@ -51,6 +51,7 @@ def test_ring_spaces(ring_env):
     assert float(p.sim.dt) == pytest.approx(0.2)
     assert float(p.sim.human.a) == pytest.approx(1.3) and float(p.sim.human.b) == 2.0
     assert RingHRLEnv().warmup_steps == 500 and RingHRLEnv().horizon == 1500
+    assert RingHRLEnv().reward_form == "mean_sq"  # the thesis's code (h-baselines)
 
 
 def test_ring_rollout_frames_and_reward(ring_env):
@@ -71,14 +72,14 @@ def test_ring_rollout_frames_and_reward(ring_env):
         assert float(o[-1, 0]) == float(obs[env.goal_indices[0]])
         v = np.asarray(s.speed, np.float64)
         assert not bool(np.any(s.collided))
-        np.testing.assert_allclose(float(r), 0.1 * 22 * v.mean() ** 2, rtol=1e-5)
-    # the h-baselines form on the same state
-    env2 = RingHRLEnv(warmup_steps=50, horizon=30, reward_form="mean_sq")
+        np.testing.assert_allclose(float(r), 0.1 * v.mean() ** 2, rtol=1e-5)  # h-baselines'
+    # Ch. 4.9's formula on the same state: 0.1 n mean(v)^2 = 0.1 (sum v)^2 / n
+    env2 = RingHRLEnv(warmup_steps=50, horizon=30, reward_form="n_mean_sq")
     v = np.asarray(out[-1][1].traffic.speed, np.float64)
     np.testing.assert_allclose(float(env2.reward(p, out[-1][1].traffic.speed)),
-                               0.1 * v.mean() ** 2, rtol=1e-5)
-    np.testing.assert_allclose(float(env.reward(p, out[-1][1].traffic.speed)),
                                0.1 * (v.sum()) ** 2 / 22, rtol=1e-5)
+    np.testing.assert_allclose(float(env.reward(p, out[-1][1].traffic.speed)),
+                               0.1 * v.mean() ** 2, rtol=1e-5)
 
 
 def test_ring_action_scaling(ring_env):

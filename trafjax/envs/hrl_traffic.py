@@ -160,9 +160,11 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
     Observation (25,) = 5 frames (oldest first) of, per AV, [v_ego (m/s), v_lead (m/s),
     gap_lead (m), v_follow (m/s), gap_follow (m)]; the follower of AV slot i is slot i - 1
     (cyclic) and its gap is that slot's bumper-to-bumper ``gap``. Action (num_av,) in [-1, 1],
-    scaled by the 0.5 m/s^2 acceleration bound. Reward: ``n_mean_sq`` (Ch. 4.9)
-    0.1 n mean(v)^2 = 0.1/n (sum v)^2 with n = 22; ``mean_sq`` (h-baselines) 0.1 mean(v)^2; a
-    collision gives reward 0 and terminates. Goal: desired AV speed in [0, 10] m/s.
+    scaled by the 0.5 m/s^2 acceleration bound. Reward: ``mean_sq`` (the default, as in the
+    thesis's own code, h-baselines' non-Flow ring) 0.1 mean(v)^2; ``n_mean_sq`` (the formula
+    of Ch. 4.9) 0.1 n mean(v)^2 = 0.1/n (sum v)^2 with n = 22, 22 times larger, which puts the
+    manager's Q values near 4e4 and pins its goal to a bound (``docs/results.md``); a collision
+    gives reward 0 and terminates. Goal: desired AV speed in [0, 10] m/s.
     """
 
     num_vehicles: int = checked(22, POSITIVE_INT)
@@ -170,7 +172,7 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
     warmup_steps: int = checked(500, NON_NEGATIVE_INT)  # h-baselines; thesis Ch. 4 says 1500
     horizon: int = checked(1500, POSITIVE_INT)
     dt: float = checked(0.2, Range(0.0, MAX_DT, low_open=True), "s")
-    reward_form: RewardForm = "n_mean_sq"
+    reward_form: RewardForm = "mean_sq"  # the thesis's code; "n_mean_sq": Ch. 4.9's formula
     noise_form: str = "sqrt_dt"
     av_controller: str = "external"  # "human": the all-human baseline (actions are ignored)
     name: str = "ring-hrl-v0"
