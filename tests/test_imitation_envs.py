@@ -120,7 +120,10 @@ def test_bad_actions_are_read_at_the_boundary(drive):
 
 
 def test_small_bottleneck_env():
+    with pytest.raises(ValidationError, match="count_at"):
+        make("bottleneck-imitation-v0", **{**BOTTLENECK, "count_at": [500.0, 9000.0]})
     env, params = make("bottleneck-imitation-v0", **BOTTLENECK)
+    assert env.count_at == (500.0, 1500.0)
     params = params.replace(T_min=1.6, T_max=1.6)
     assert env.observation_space(params).shape == (8, 15)
     out, final = jax.jit(lambda k: scan_env(env, params, env.horizon, k,

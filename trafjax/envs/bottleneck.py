@@ -86,8 +86,11 @@ class BottleneckImitationEnv(ImitationEnv):
     def __post_init__(self):
         validate(self)
         check_literals(self)
+        object.__setattr__(self, "count_at", tuple(float(x) for x in self.count_at))
         if not self.start < self.length:
             raise fail("start", self.start, f"< length = {self.length:g} m")
+        if not all(0.0 < x < self.length for x in self.count_at):
+            raise fail("count_at", list(self.count_at), f"positions in (0, {self.length:g}) m")
 
     def _build(self) -> tuple[Scenario, BottleneckParams]:
         scenario, params = bottleneck_single(length=self.length, start=self.start,
