@@ -1,6 +1,8 @@
 """Imitation learning: the labelled samples, DAgger's aggregation of the learner's own states,
 behaviour cloning's compounding error against DAgger's recovery, and a runner round trip."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,25 +58,44 @@ def test_a_rollout_records_one_step_in_k_of_the_same_episode():
     assert np.abs(learner.obs[..., 2]).max() > 0.01  # the constant action drifts off the lane
 
 
-def one_iteration(variant):
-    trainer = make_train(ImitationConfig(variant=variant, num_iterations=1, **SMALL), ENV,
-                         PARAMS)
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(3), trainer.default_hparams)
-    state, metrics = jax.jit(trainer.iteration)(state)
+@functools.cache
+def training(variant, seeds=3, iterations=8):
+    """``iterations`` iterations of ``seeds`` vmapped seeds, iteration by iteration: -> (trainer,
+    the states after the first iteration, the final states, metrics (seeds, iterations))."""
+    trainer = make_train(ImitationConfig(variant=variant, num_iterations=iterations, **SMALL),
+                         ENV, PARAMS)
+    hparams = {k: jnp.full(seeds, v) for k, v in trainer.default_hparams.items()}
+    state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.PRNGKey(7), seeds),
+                                            hparams)
+    iteration = jax.jit(jax.vmap(trainer.iteration))
+    history = []
+    for i in range(iterations):
+        state, metrics = iteration(state)
+        history.append(jax.device_get(metrics))
+        if i == 0:
+            first = jax.device_get(state)
+    metrics = {k: np.stack([m[k] for m in history], axis=1) for k in history[0]}
+    return trainer, first, state, metrics
+
+
+def first_new_samples(variant):
+    """Seed 0's trainer, state after the first iteration, and the samples it aggregated."""
+    trainer, first, _, metrics = training(variant)
+    state = jax.tree.map(lambda x: x[0], first)
     n0 = SMALL["expert_rollouts"] * ENV.horizon * ENV.num_lanes
     new = jax.tree.map(lambda x: np.asarray(x[n0:int(state.buffer.size)]), state.buffer.data)
-    return trainer, state, metrics, new
+    return trainer, state, {k: v[0, 0] for k, v in metrics.items()}, new
 
 
 def test_dagger_aggregates_expert_labels_on_the_learners_own_states():
-    trainer, state, metrics, new = one_iteration("dagger")
+    trainer, state, metrics, new = first_new_samples("dagger")
     assert int(state.buffer.size) == (SMALL["expert_rollouts"] + 1) * ENV.horizon * ENV.num_lanes
     obs, label = new["obs"], new["label"][:, 0] * ENV.a_max  # back to m/s
     # the labels are the expert's actions on the stored states
     np.testing.assert_allclose(label, expert_label(obs), rtol=1e-5, atol=1e-5)
     # the stored states are the learner's trajectory: replay its actions through the dynamics
-    act = np.asarray(jax.vmap(trainer.policy(state))(obs.reshape(-1, ENV.num_lanes, 3)))
     traj = obs.reshape(-1, ENV.num_lanes, 3)  # (horizon, lanes, 3)
+    act = np.asarray(jax.vmap(trainer.policy(state))(traj))
     y, sin_p = traj[:, :, 2] * ENV.y_scale, traj[:, :, 0]
     drift = PARAMS.lam * y + act[..., 0] - PARAMS.curve * sin_p
     y_next = np.clip(y + PARAMS.dt * drift, -PARAMS.y_max, PARAMS.y_max)
@@ -85,17 +106,16 @@ def test_dagger_aggregates_expert_labels_on_the_learners_own_states():
 
 
 def test_bc_aggregates_only_the_experts_states():
-    _, _, metrics, new = one_iteration("bc")
+    _, _, metrics, new = first_new_samples("bc")
     np.testing.assert_array_equal(new["obs"][:, 2], 0.0)  # the expert keeps y = 0 exactly
     np.testing.assert_allclose(new["label"][:, 0] * ENV.a_max, expert_label(new["obs"]),
                                rtol=1e-5, atol=1e-5)
     assert float(metrics["mean_return"]) == 0.0
 
 
-def learner_returns(variant, seeds=3):
-    trainer = make_train(ImitationConfig(variant=variant, num_iterations=8, **SMALL), ENV,
-                         PARAMS)
-    states, metrics = jax.jit(trainer.vmap_seeds)(jax.random.split(jax.random.PRNGKey(7), seeds))
+def learner_returns(variant):
+    """(seeds, 4) returns of the final policies, and the training metrics."""
+    trainer, _, states, metrics = training(variant)
 
     def episode(state, key):
         rewards, _ = policy_episode(ENV, PARAMS, trainer.policy(state), key,
@@ -103,8 +123,8 @@ def learner_returns(variant, seeds=3):
         return jnp.sum(rewards)
 
     keys = jax.random.split(jax.random.PRNGKey(11), 4)
-    returns = jax.vmap(lambda s: jax.vmap(lambda k: episode(s, k))(keys))(states)
-    return np.asarray(returns), jax.device_get(metrics)
+    returns = jax.jit(jax.vmap(lambda s: jax.vmap(lambda k: episode(s, k))(keys)))(states)
+    return np.asarray(returns), metrics
 
 
 def test_bc_fails_and_dagger_recovers():
@@ -113,11 +133,11 @@ def test_bc_fails_and_dagger_recovers():
     on its own drifting states, learns the correction and keeps the lane, on every seed."""
     bc, bc_metrics = learner_returns("bc")
     dagger, dagger_metrics = learner_returns("dagger")
-    assert np.all(np.asarray(bc_metrics["action_rmse"])[:, -1] < 0.1)  # on the expert's states
+    assert np.all(bc_metrics["action_rmse"][:, -1] < 0.1)  # on the expert's states
     assert np.all(bc < -50.0), bc  # the worst possible is -4 per step, -400
     assert np.all(dagger > -1.0), dagger
-    assert np.all(np.asarray(dagger_metrics["action_rmse"])[:, -1] < 0.1)  # on its own states
-    assert np.all(np.diff(np.asarray(dagger_metrics["dataset_size"]), axis=1) == 200)
+    assert np.all(dagger_metrics["action_rmse"][:, -1] < 0.1)  # on its own states
+    assert np.all(np.diff(dagger_metrics["dataset_size"], axis=1) == 200)
 
 
 def test_bad_configs_are_one_line_errors():
