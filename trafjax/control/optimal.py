@@ -85,7 +85,7 @@ class BoundParams(Validated):
     lag_weight: float = checked(1e-2, NON_NEGATIVE, "1/m^2")
     s_min: float = checked(2.0, NON_NEGATIVE, "m")  # minimum safe gap: IDM's jam distance s0
     h_min: float = checked(0.5, NON_NEGATIVE, "s")  # minimum safe time headway (Table 6.2)
-    gap_weight: float = checked(1e-1, NON_NEGATIVE, "1/m^2")
+    gap_weight: float = checked(100.0, NON_NEGATIVE, "1/m^2")
 
 
 class Platoon(NamedTuple):
