@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import jax
@@ -30,6 +31,7 @@ from trafjax.control import optimal
 from trafjax.envs.platoon import PlatoonImitationEnv
 from trafjax.evaluate_ch6 import episode_columns, zero_policy
 from trafjax.rl.trainer import policy_episode
+from trafjax.validation import ValidationError, validate
 
 
 def problem_of(drive: str) -> optimal.Platoon:
@@ -108,11 +110,20 @@ def main() -> None:
     p.add_argument("--max-lag", type=float, default=optimal.BoundParams.max_lag, help="m")
     p.add_argument("--json", action="store_true", help="one JSON object per row")
     args = p.parse_args()
+    try:
+        config = optimal.BoundConfig(iterations=args.iterations)
+        bound = optimal.BoundParams(max_lag=args.max_lag)
+        validate(config)
+        validate(bound)
+        drives = args.drive or data.i24_drives()
+        for drive in drives:
+            data.i24_drive(drive)
+    except (FileNotFoundError, ValidationError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
     compile_cache.enable()
-    config = optimal.BoundConfig(iterations=args.iterations)
-    bound = optimal.BoundParams(max_lag=args.max_lag)
     rows = []
-    for drive in args.drive or data.i24_drives():
+    for drive in drives:
         new = drive_rows(drive, config, bound)
         rows.extend(new)
         if args.json:
