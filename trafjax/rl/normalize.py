@@ -16,11 +16,18 @@ class RunningStats:
     def create(cls, obs_dim: int) -> RunningStats:
         return cls(jnp.zeros(obs_dim), jnp.ones(obs_dim), jnp.asarray(1e-4, jnp.float32))
 
-    def update(self, batch) -> RunningStats:
-        """Merge a batch (..., obs_dim) of observations."""
+    def update(self, batch, weight=None) -> RunningStats:
+        """Merge a batch (..., obs_dim) of observations; ``weight`` (...,), if given, weighs
+        each (a 0/1 mask leaves out the 0 rows; an all-zero weight changes nothing)."""
         batch = batch.reshape(-1, batch.shape[-1])
-        n = batch.shape[0]
-        b_mean, b_var = jnp.mean(batch, 0), jnp.var(batch, 0)
+        if weight is None:
+            n = batch.shape[0]
+            b_mean, b_var = jnp.mean(batch, 0), jnp.var(batch, 0)
+        else:
+            w = weight.reshape(-1, 1)
+            n = jnp.sum(w)
+            b_mean = jnp.sum(w * batch, 0) / jnp.maximum(n, 1e-8)
+            b_var = jnp.sum(w * (batch - b_mean) ** 2, 0) / jnp.maximum(n, 1e-8)
         total = self.count + n
         delta = b_mean - self.mean
         mean = self.mean + delta * n / total
