@@ -12,6 +12,7 @@ from lane_keeping import LaneKeeping
 from trafjax import experiments, runfolder, runner
 from trafjax.imitation import dataset
 from trafjax.imitation.dagger import ImitationConfig, make_train
+from trafjax.rl.normalize import RunningStats
 from trafjax.rl.trainer import policy_episode
 from trafjax.validation import ValidationError
 
@@ -40,6 +41,18 @@ def test_samples_flatten_agents_and_keep_the_weights():
     assert dataset.agents((10, 15), (10, 1)) == 10 and dataset.agents((4,), (1,)) == 1
     with pytest.raises(ValueError, match="leading"):
         dataset.agents((10, 15), (9, 1))
+
+
+def test_weighted_observation_statistics_leave_out_the_zero_rows():
+    x = np.random.default_rng(0).normal(1.0, 3.0, (50, 3)).astype(np.float32)
+    w = (np.arange(50) % 2).astype(np.float32)
+    kept = RunningStats.create(3).update(jnp.asarray(x[w > 0]))
+    weighted = RunningStats.create(3).update(jnp.asarray(x), jnp.asarray(w))
+    np.testing.assert_allclose(weighted.mean, kept.mean, rtol=1e-5)
+    np.testing.assert_allclose(weighted.var, kept.var, rtol=1e-5)
+    none = RunningStats.create(3).update(jnp.asarray(x), jnp.zeros(50))
+    np.testing.assert_array_equal(none.mean, 0.0)
+    np.testing.assert_array_equal(none.var, 1.0)
 
 
 def test_a_rollout_records_one_step_in_k_of_the_same_episode():

@@ -21,8 +21,8 @@ The dataset is a fixed-capacity ring (``buffer_size`` samples; once full the old
 overwritten) inside the training state; per-AV observations are flattened into samples (see
 ``dataset``). Network: ``MLP(hidden)`` with ``activation`` and dropout after each hidden layer
 (training only), on observations normalised by running statistics of the dataset's
-observations (``normalize_obs``); its output is the action in half-ranges of the action box,
-clipped and scaled to the box when acting.
+observations of weight 1 (``normalize_obs``); its output is the action in half-ranges of the
+action box, clipped and scaled to the box when acting.
 
 Metrics per iteration: ``env_steps`` (all episodes so far, the initial expert ones included),
 ``mean_return`` (of the iteration's new episodes: the learner's for DAgger, the expert's for BC;
@@ -137,7 +137,8 @@ def make_train(config: ImitationConfig, env, env_params) -> Trainer:
         rollouts = dataset.labelled_rollouts(env, env_params, act, key, prob, num,
                                              config.sample_every, label_every_step)
         samples = dataset.to_samples(rollouts, low, high)
-        stats = stats.update(samples["obs"]) if config.normalize_obs else stats
+        if config.normalize_obs:
+            stats = stats.update(samples["obs"], samples["weight"])
         return replay.add_batch(buffer, samples), stats, rollouts
 
     def init(key, hparams):
