@@ -17,7 +17,11 @@ signs is a uniform angle on the circle). sin and cos on [0, pi/2] are Taylor pol
 degree 11 and 12 (truncation below 6e-9, under float32 rounding). So the draws are N(0, 1) up to
 float32 rounding, except that |z| <= sqrt(46 log 2) = 5.65 (u1 >= 2^-23): tails beyond
 5.65 sigma, probability 1.6e-8, are cut. The stream differs from ``jax.random.normal``'s for the
-same key; ``GENERATORS["threefry"]`` is that one, to reproduce earlier runs.
+same key; ``GENERATORS["threefry"]`` is that one (the simulator's default).
+
+The fused hash makes the step faster but XLA's compile slower (it fuses the 20 rounds into
+several consumers), so ``Simulator.noise_generator="box_muller"`` is opted into by long
+simulation runs, not made the default.
 """
 
 from __future__ import annotations

@@ -74,8 +74,9 @@ class Simulator:
     - ``noise_form``: ``sqrt_dt`` adds sqrt(dt) N(0, noise) (Flow since mid-2020); ``unscaled``
       adds N(0, noise) (the earlier papers).
     - ``noise_generator``: how the N(0, 1) draws are made (``noise.GENERATORS``):
-      ``box_muller`` (default, ``noise.normal``: one fused Threefry-2x32 hash per two normals,
-      Box-Muller), ``threefry`` (``jax.random.normal``, the stream of earlier runs).
+      ``threefry`` (default, ``jax.random.normal``) or ``box_muller`` (``noise.normal``: one
+      fused Threefry-2x32 hash per two normals; a faster step but a slower compile, see
+      ``docs/results.md``).
     - ``av_failsafe``: apply the safe-velocity failsafe (``models.safe_velocity``) to AVs not
       driving as humans, on the gap beyond ``failsafe_gap``.
     - ``human_failsafe``: cap human accelerations (noise included) by the same safe velocity on
@@ -93,7 +94,7 @@ class Simulator:
     av_controller: AVController = "external"
     controllers: tuple[str, ...] | None = None
     noise_form: NoiseForm = "sqrt_dt"
-    noise_generator: noise.Generator = "box_muller"
+    noise_generator: noise.Generator = "threefry"
     av_failsafe: bool = True
     human_failsafe: bool = True
     pi_history_steps: int = 380
