@@ -1,10 +1,13 @@
 """Simulator throughput: the 22-vehicle IDM ring with noise (dt 0.1) against SUMO.
 
     python benchmarks/sim_throughput.py [--json] [--steps 1000] [--batches 1,64,1024,4096]
+        [--noise-generators threefry,box_muller]
 
 Rows:
 - ``trafjax sim``: ``Simulator.step`` (the code every env uses) of all-human rings, vmapped over
-  ``batch`` rings, ``steps`` steps in one ``lax.scan``; compile time reported separately;
+  ``batch`` rings, ``steps`` steps in one ``lax.scan``; compile time reported separately; with
+  the default noise generator (``threefry``, ``jax.random.normal``), and as ``trafjax sim
+  box_muller`` with ``Simulator.noise_generator="box_muller"`` (``sim/noise.py``);
 - ``trafjax sim x2 dev``: the same batch split over the machine's two cores as two XLA host
   devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``, set by this script);
 - ``trafjax ring-v0``: the same through ``ring-v0``'s ``env.step`` (1 AV, observation, reward);
@@ -46,10 +49,11 @@ def timed(fn, *args):
     return t1 - t0, time.perf_counter() - t1
 
 
-def sim_row(batch: int, steps: int, devices: int = 1) -> dict:
+def sim_row(batch: int, steps: int, devices: int = 1, generator: str = "threefry") -> dict:
     """All-human rings through ``Simulator.step``; with ``devices`` > 1 the batch is split over
     that many host devices with ``shard_map`` (one XLA CPU thread each)."""
-    scenario, params = scenarios.ring(NUM_VEHICLES, 0, 260.0, noise=0.2, av_controller="human")
+    scenario, params = scenarios.ring(NUM_VEHICLES, 0, 260.0, noise=0.2, av_controller="human",
+                                      noise_generator=generator)
     sim = scenario.sim
     local = batch // devices
 
@@ -75,6 +79,7 @@ def sim_row(batch: int, steps: int, devices: int = 1) -> dict:
         keys = keys[0]
     first, second = timed(jax.jit(run), keys)
     name = "trafjax sim" if devices == 1 else f"trafjax sim x{devices} dev"
+    name += "" if generator == "threefry" else f" {generator}"
     return row(name, batch, steps, first - second, second)
 
 
@@ -129,15 +134,18 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=1000, help="steps per timed run (batch >= 64)")
     p.add_argument("--batches", default="1,64,1024,4096")
     p.add_argument("--sumo-steps", type=int, default=20000)
+    p.add_argument("--noise-generators", default="threefry,box_muller",
+                   help="Simulator.noise_generator values of the trafjax sim rows")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     batches = [int(b) for b in args.batches.split(",")]
     rows = []
     for batch in batches:
         steps = args.steps * 10 if batch == 1 else args.steps
-        rows.append(sim_row(batch, steps))
-        if batch > 1 and len(jax.devices()) > 1:
-            rows.append(sim_row(batch, steps, devices=len(jax.devices())))
+        for generator in args.noise_generators.split(","):
+            rows.append(sim_row(batch, steps, generator=generator))
+            if batch > 1 and len(jax.devices()) > 1:
+                rows.append(sim_row(batch, steps, len(jax.devices()), generator))
         rows.append(env_row(batch, steps))
     rows += sumo_rows(args.sumo_steps)
     best = max(r["vehicle_steps_per_s"] for r in rows if r["engine"].startswith("trafjax sim"))
@@ -149,10 +157,10 @@ def main(argv=None) -> int:
         print(json.dumps(result))
         return 0
     print(f"22-vehicle IDM ring with noise, dt 0.1, on {result['device']}")
-    print(f"{'engine':<16} {'batch':>6} {'steps':>6} {'compile s':>10} {'env steps/s':>12} "
+    print(f"{'engine':<28} {'batch':>6} {'steps':>6} {'compile s':>10} {'env steps/s':>12} "
           f"{'veh steps/s':>12}")
     for r in rows:
-        print(f"{r['engine']:<16} {r['batch']:>6} {r['steps']:>6} {r['compile_s']:>10.2f} "
+        print(f"{r['engine']:<28} {r['batch']:>6} {r['steps']:>6} {r['compile_s']:>10.2f} "
               f"{r['env_steps_per_s']:>12.3e} {r['vehicle_steps_per_s']:>12.3e}")
     print(f"best trafjax: {best:.3e} vehicle steps/s"
           + (f"; SUMO {sumo:.3e}; ratio {best / sumo:.1f}x" if sumo else "; SUMO not installed"))
