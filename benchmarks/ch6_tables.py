@@ -4,7 +4,8 @@
     python benchmarks/ch6_tables.py --table bottleneck [--seeds 1] [--small]
 
 ``platoon``: Table 6.4's columns (distance travelled by the AV slots, MPG of the AVs, MPG of all)
-on every shipped I-24 drive, human and expert, the average, and the thesis's averages beside.
+on every shipped I-24 drive, human, the global-sensing expert and the downstream-U
+FollowerStopper (Ch. 5's expert), the averages, and the thesis's averages beside.
 ``bottleneck``: Table 6.3's columns (throughput at 1 km and 9 km over the control hour, MPG of
 the AVs and of all vehicles on 0-12 km) at T = 1.4 ... 1.8 s, after a 3600 s warm-up (``--small``:
 a 3 km road with the bottleneck at 2 km, 600 s + 600 s, counts at 0.5 and 1.5 km, to try it).
@@ -34,6 +35,9 @@ THESIS_63 = {1.4: (1858, 1862, 42.32, 57.93, 58.15), 1.5: (1740, 1709, 43.10, 52
              1.8: (1458, 1425, 38.71, 40.49, 40.50)}
 """T -> human throughput at 1 km, at 9 km (veh/h), human MPG all, expert MPG AVs, expert MPG all."""
 THESIS_64 = {"human": (13.53, None, 39.23), "expert": (13.44, 46.0, 45.73)}
+CONTROLLERS = (("human", "global"), ("expert", "global"), ("expert", "follower_stopper"))
+"""(controller, expert) of the platoon rows: the human baseline, the global-sensing expert and
+FollowerStopper with gap recovery whose U is the mean segment speed of the 3000 m ahead."""
 SMALL = {"length": 3000.0, "start": 2000.0, "num_slots": 300, "warmup_steps": 6000,
          "horizon": 6000, "count_at": (500.0, 1500.0)}
 
@@ -41,9 +45,10 @@ SMALL = {"length": 3000.0, "start": 2000.0, "num_slots": 300, "warmup_steps": 60
 def platoon_table(figure: Path | None) -> list[dict]:
     rows = []
     for drive in data.i24_drives():
-        for controller in ("human", "expert"):
+        for controller, expert in CONTROLLERS:
             start = time.perf_counter()
-            row = evaluate_drive(drive, controller)
+            row = evaluate_drive(drive, controller, expert=expert)
+            row["controller"] = controller if expert == "global" else f"{controller} ({expert})"
             row["wall_s"] = time.perf_counter() - start
             rows.append(row)
     print("| drive | controller | distance (km) | MPG AVs | MPG all | collisions |")
@@ -53,10 +58,10 @@ def platoon_table(figure: Path | None) -> list[dict]:
         gain = "" if r is human else f" ({r['mpg_all'] / human['mpg_all'] - 1:+.1%})"
         print(f"| {r['drive']} | {r['controller']} | {r['distance_km']:.2f} | {r['mpg_av']:.2f} | "
               f"{r['mpg_all']:.2f}{gain} | {r['collisions']} |")
-    for controller in ("human", "expert"):
+    for controller in dict.fromkeys(r["controller"] for r in rows):
         mine = [r for r in rows if r["controller"] == controller]
         d, a, m = (np.mean([r[k] for r in mine]) for k in ("distance_km", "mpg_av", "mpg_all"))
-        td, ta, tm = THESIS_64[controller]
+        td, ta, tm = THESIS_64.get(controller, ("-", None, "-"))
         print(f"| **average** | {controller} | {d:.2f} | {a:.2f} | {m:.2f} | thesis: {td} km, "
               f"{ta if ta else '-'} / {tm} mpg |")
     if figure is not None:

@@ -58,12 +58,13 @@ def episode_columns(env, params, policy, key) -> dict:
     return out
 
 
-def drive_env(drive: str | Path, controller: str):
-    """(env, params) of ``platoon-imitation-v0`` on ``drive`` for a built-in controller, or for
-    a run folder: (env, params, run) with the run's own static and observation options."""
+def drive_env(drive: str | Path, controller: str, expert: str = "global"):
+    """(env, params, None) of ``platoon-imitation-v0`` on ``drive`` for a built-in controller
+    (``expert``: which expert ``controller="expert"`` is), or for a run folder (env, params, run)
+    with the run's own static and observation options."""
     drive = str(drive)
     if controller in BUILT_IN:
-        env = PlatoonImitationEnv(drive=drive, controller=controller)
+        env = PlatoonImitationEnv(drive=drive, controller=controller, expert=expert)
         return env, env.default_params(), None
     from trafjax import runner  # the CLI layer may load runs; nothing below it does
 
@@ -78,10 +79,11 @@ def drive_env(drive: str | Path, controller: str):
     return env, params, run
 
 
-def evaluate_drive(drive: str | Path, controller: str, seed: int = 0) -> dict:
+def evaluate_drive(drive: str | Path, controller: str, seed: int = 0,
+                   expert: str = "global") -> dict:
     """Table 6.4's columns on one drive (see the module docstring); a run folder's seeds are
     averaged, each seed's numbers under ``per_seed``."""
-    env, params, run = drive_env(drive, controller)
+    env, params, run = drive_env(drive, controller, expert)
     env.check_params(params)
     key = jax.random.PRNGKey(seed)
     if run is None:
