@@ -129,7 +129,8 @@ class PlatoonImitationEnv(ImitationEnv):
         traffic = self.scenario.init(params.sim)
         is_av = jnp.zeros(self.num_vehicles, bool).at[self.av_slots].set(True)
         traffic = traffic.replace(kind=jnp.where(is_av, AV, HUMAN).astype(jnp.int32))
-        state = self.initial_state(traffic, profile_at(params.segment_times, params.segment_table, 0.0))
+        first = profile_at(params.segment_times, params.segment_table, 0.0)
+        state = self.initial_state(traffic, first)
         return self.observe(params, state), state
 
     def rows(self, state, params):
