@@ -113,6 +113,8 @@ def test_descent_lowers_fuel_without_overlap_and_keeps_the_distance(problem):
     first, last = bound.history[0], bound.history[-1]
     assert np.all(np.isfinite(bound.history))
     assert float(last) < float(first) - 1e-3
+    best = oc.objective(bound.optimal, bound.baseline, problem, BOUND)  # the best iterate kept
+    assert float(best) == pytest.approx(float(np.min(bound.history)), abs=1e-5)
     assert float(oc.mpg_all(bound.optimal)) > float(oc.mpg_all(bound.initial))
     assert float(oc.mpg_all(bound.optimal)) > float(oc.mpg_all(bound.baseline))
     result = oc.summary(bound.optimal, problem, CONFIG, bound.baseline)

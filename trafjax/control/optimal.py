@@ -232,8 +232,8 @@ class Bound(NamedTuple):
     baseline: Totals  # every AV driving as a human
     initial: Totals  # the AVs tracking the starting plan (iteration 0)
     optimal: Totals  # the AVs tracking the optimised plan
-    plan: jnp.ndarray  # (K + 1, A) m/s
-    history: jnp.ndarray  # (iterations,) objective per step
+    plan: jnp.ndarray  # (K + 1, A) m/s, the iterate with the lowest objective
+    history: jnp.ndarray  # (iterations,) objective of each iterate
     start: str  # which starting plan won: "average W s" or "given i"
 
 
@@ -259,7 +259,9 @@ def optimise(problem: Platoon, config: BoundConfig | None = None,
     """Adam (cosine-decayed step) on the knot speeds. The descent starts from the best (lowest
     objective) of the baseline's speeds averaged over each of ``config.start_windows`` and the
     given ``starts`` ((K + 1, A) plans, e.g. a controller's recorded speeds: the bound is then
-    at least as good as that controller, up to the knot grid). One compiled scan. Defaults:
+    at least as good as that controller, up to the knot grid). Returns the iterate with the
+    lowest objective (the descent is not monotone: the safety penalty is steep). One compiled
+    scan. Defaults:
     ``BoundConfig()`` and ``BoundParams()``."""
     config = BoundConfig() if config is None else config
     bound = BoundParams() if bound is None else bound
@@ -277,13 +279,15 @@ def optimise(problem: Platoon, config: BoundConfig | None = None,
 
     def descend(plan):
         def step(carry, _):
-            plan, opt_state = carry
-            plan, opt_state, value, _ = gradient_step(loss, plan, opt_state, tx)
-            return (plan, opt_state), value
+            plan, opt_state, best, best_value = carry
+            new, opt_state, value, _ = gradient_step(loss, plan, opt_state, tx)
+            better = value < best_value
+            best = jnp.where(better, plan, best)
+            return (new, opt_state, best, jnp.minimum(value, best_value)), value
 
-        (plan, _), history = jax.lax.scan(step, (plan, tx.init(plan)), None,
-                                          config.iterations)
-        return plan, history
+        init = (plan, tx.init(plan), plan, jnp.asarray(jnp.inf))
+        (_, _, best, _), history = jax.lax.scan(step, init, None, config.iterations)
+        return best, history
 
     own = initial_plan(problem, baseline.av_speed)
     dt_knot = config.knot_steps * float(problem.params.dt)
