@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from trafjax.sim import lanes, models
-from trafjax.sim.neighbours import Neighbours, find_neighbours
+from trafjax.sim.neighbours import OFFSETS, Neighbours, find_neighbours
 from trafjax.sim.network import Network, speed_limit_ahead
 from trafjax.sim.state import NO_LEADER, TrafficState
 from trafjax.validation import FRACTION, NON_NEGATIVE, POSITIVE, Validated, checked
@@ -92,40 +92,85 @@ def decision_due(p: LaneChangeParams, time, dt, num_slots: int):
 
 
 def _accel(accel_fn, driver, dt, who, v, v_lead, gap):
-    """Noise-free model acceleration of the vehicles in slots ``who`` (``NO_LEADER``: 0)."""
+    """Noise-free model accelerations (m/s^2) of the vehicles in slots ``who`` (any shape;
+    ``NO_LEADER`` gives 0), all in one call of the model."""
     d = jax.tree.map(lambda f: f[who], driver)
     return jnp.where(who != NO_LEADER, accel_fn(d, v, v_lead, gap, dt), 0.0)
 
 
-def _candidate(accel_fn, driver, network, params, state, nb: Neighbours, row: int, base):
-    """Incentive margin and feasibility of moving to the lane of ``Neighbours`` row ``row``."""
+def _ahead(network: Network, road, state: TrafficState, nb: Neighbours, row: int):
+    """Gap (m) and speed (m/s) of what lies ahead in the lane of row ``row``: its leader, or the
+    lane's end where that is closer."""
+    gap, v_lead = nb.leader_gap[row], nb.leader_speed[row]
+    if network.topology == "open":
+        lane = state.lane + OFFSETS[row]
+        gap, v_lead = lanes.lane_end_obstacle(road, lane, state.position, gap, v_lead)
+    return gap, v_lead
+
+
+def _gains(accel_fn, network: Network, params, state: TrafficState, nb: Neighbours):
+    """MOBIL margins (2, N) and safety (2, N) of the moves right (row 0) and left (row 1),
+    from the nine accelerations each candidate needs, evaluated in one batch."""
     road, dt, lc = params.road, params.dt, params.lane_change
-    direction = row - 1
-    x, v, me = state.position, state.speed, jnp.arange(state.num_slots)
-    target = state.lane + direction
-    a_self, a_old_gain, own_end = base
-    lead_gap, v_lead = nb.leader_gap[row], nb.leader_speed[row]
-    if network.topology == "open":
-        lead_gap, v_lead = lanes.lane_end_obstacle(road, target, x, lead_gap, v_lead)
-    a_self_new = _accel(accel_fn, driver, dt, me, v, v_lead, lead_gap)
-    n, n_gap, v_n = nb.follower[row], nb.follower_gap[row], nb.follower_speed[row]
-    n_lead_gap = n_gap + state.length + nb.leader_gap[row]  # n's gap to its leader today
-    a_n = _accel(accel_fn, driver, dt, n, v_n, nb.leader_speed[row], n_lead_gap)
-    a_n_new = _accel(accel_fn, driver, dt, n, v_n, v, n_gap)
-    margin, safe = mobil(lc, a_self_new - a_self, a_n_new - a_n, a_old_gain, a_n_new, direction)
-    safe &= (lead_gap > 0.0) & (n_gap > 0.0)  # and neither can be forced into an overlap:
-    safe &= v <= models.safe_velocity(v, v_lead, lead_gap, dt)
-    safe &= (n == NO_LEADER) | (v_n <= models.safe_velocity(v_n, v, n_gap, dt))
+    v0 = speed_limit_ahead(road, state.position, params.limit_decel)
+    driver = state.driver.replace(v0=jnp.minimum(state.driver.v0, v0))
+    v, me = state.speed, jnp.arange(state.num_slots)
+    o, o_gap, v_o = nb.follower[1], nb.follower_gap[1], nb.follower_speed[1]
+    own_gap, own_v = _ahead(network, road, state, nb, 1)
+    ahead = [_ahead(network, road, state, nb, row) for row in (0, 2)]
+    who, speed, lead_speed, gap = [me, o, o], [v, v_o, v_o], [own_v, v, nb.leader_speed[1]], [
+        own_gap, o_gap, o_gap + state.length + nb.leader_gap[1]]
+    for row, (lead_gap, v_lead) in zip((0, 2), ahead, strict=True):
+        n, n_gap, v_n = nb.follower[row], nb.follower_gap[row], nb.follower_speed[row]
+        who += [me, n, n]
+        speed += [v, v_n, v_n]
+        lead_speed += [v_lead, nb.leader_speed[row], v]
+        gap += [lead_gap, n_gap + state.length + nb.leader_gap[row], n_gap]
+    a = _accel(accel_fn, driver, dt, jnp.stack(who), jnp.stack(speed), jnp.stack(lead_speed),
+               jnp.stack(gap))
+    a_old_gain = a[2] - a[1]
+    margins, safes = [], []
+    for i, row in enumerate((0, 2)):
+        a_self_new, a_n, a_n_new = a[3 + 3 * i], a[4 + 3 * i], a[5 + 3 * i]
+        lead_gap, v_lead = ahead[i]
+        n, n_gap, v_n = nb.follower[row], nb.follower_gap[row], nb.follower_speed[row]
+        margin, safe = mobil(lc, a_self_new - a[0], a_n_new - a_n, a_old_gain, a_n_new,
+                             OFFSETS[row])
+        safe &= (lead_gap > 0.0) & (n_gap > 0.0)  # and neither can be forced into an overlap:
+        safe &= v <= models.safe_velocity(v, v_lead, lead_gap, dt)
+        safe &= (n == NO_LEADER) | (v_n <= models.safe_velocity(v_n, v, n_gap, dt))
+        margins.append(margin)
+        safes.append(safe & _lane_allows(network, road, lc, state, OFFSETS[row]))
+    return jnp.stack(margins), jnp.stack(safes)
+
+
+def _lane_allows(network: Network, road, lc: LaneChangeParams, state: TrafficState, offset: int):
+    """(N,) bool: the lane ``offset`` away exists beside the vehicle, and on an open road does
+    not end within ``mandatory_distance`` unless it runs further than the vehicle's own lane
+    (which, once the own lane ends within that distance, is the only way allowed)."""
+    target = state.lane + offset
     exists = (target >= 0) & (target < network.num_lanes)
-    if network.topology == "open":
-        exists &= lanes.lane_open_at(road, target, x, x - state.length)
-        target_end = lanes.distance_to_end(road, target, x)
-        urgent = own_end < lc.mandatory_distance
-        better = target_end > own_end
-        urgency = lc.mandatory_gain * jnp.clip(1.0 - own_end / lc.mandatory_distance, 0.0, 1.0)
-        margin = margin + jnp.where(better, urgency, 0.0)
-        exists &= jnp.where(urgent, better, target_end >= lc.mandatory_distance)
-    return margin, safe & exists
+    if network.topology != "open":
+        return exists
+    x = state.position
+    own_end = lanes.distance_to_end(road, state.lane, x)
+    target_end = lanes.distance_to_end(road, target, x)
+    exists &= lanes.lane_open_at(road, target, x, x - state.length)
+    better = target_end > own_end
+    return exists & jnp.where(own_end < lc.mandatory_distance, better,
+                              target_end >= lc.mandatory_distance)
+
+
+def _urgency(network: Network, road, lc: LaneChangeParams, state: TrafficState, offset: int):
+    """(N,) m/s^2 added to the incentive of a move towards a lane that runs further than the
+    vehicle's own, which ends ``d`` ahead: ``mandatory_gain (1 - d / mandatory_distance)+``."""
+    if network.topology != "open":
+        return jnp.zeros_like(state.position)
+    x = state.position
+    own_end = lanes.distance_to_end(road, state.lane, x)
+    better = lanes.distance_to_end(road, state.lane + offset, x) > own_end
+    urgency = lc.mandatory_gain * jnp.clip(1.0 - own_end / lc.mandatory_distance, 0.0, 1.0)
+    return jnp.where(better, urgency, 0.0)
 
 
 def change_lanes(accel_fn, network: Network, params, state: TrafficState) -> TrafficState:
@@ -136,36 +181,20 @@ def change_lanes(accel_fn, network: Network, params, state: TrafficState) -> Tra
     gap are resolved by incentive. Positions and speeds are unchanged; ``state.lane`` and
     ``state.lane_memory`` are updated (own-lane leaders are recomputed by the caller).
     """
-    road, dt, lc, mem = params.road, params.dt, params.lane_change, state.lane_memory
-    n = state.num_slots
+    road, lc, mem, n = params.road, params.lane_change, state.lane_memory, state.num_slots
     nb = find_neighbours(network, road, state)
-    v0 = speed_limit_ahead(road, state.position, params.limit_decel)
-    driver = state.driver.replace(v0=jnp.minimum(state.driver.v0, v0))
-    x, v, me = state.position, state.speed, jnp.arange(n)
-    own_gap, own_v = nb.leader_gap[1], nb.leader_speed[1]
-    own_end = lanes.distance_to_end(road, state.lane, x) if network.topology == "open" else (
-        jnp.full(n, jnp.inf))
-    if network.topology == "open":
-        own_gap, own_v = lanes.lane_end_obstacle(road, state.lane, x, own_gap, own_v)
-    a_self = _accel(accel_fn, driver, dt, me, v, own_v, own_gap)
-    o, o_gap, v_o = nb.follower[1], nb.follower_gap[1], nb.follower_speed[1]
-    a_old_gain = (_accel(accel_fn, driver, dt, o, v_o, nb.leader_speed[1],
-                         o_gap + state.length + nb.leader_gap[1])
-                  - _accel(accel_fn, driver, dt, o, v_o, v, o_gap))
-    base = (a_self, a_old_gain, own_end)
-    right, right_ok = _candidate(accel_fn, driver, network, params, state, nb, 0, base)
-    left, left_ok = _candidate(accel_fn, driver, network, params, state, nb, 2, base)
+    margin, ok = _gains(accel_fn, network, params, state, nb)
+    margin = margin + jnp.stack([_urgency(network, road, lc, state, d) for d in (-1, 1)])
     eligible = (state.active & mem.allowed & (state.time - mem.last_change >= lc.min_interval)
-                & decision_due(lc, state.time, dt, n))
-    right_ok &= eligible & (right > 0.0)
-    left_ok &= eligible & (left > 0.0)
-    go_left = left_ok & (~right_ok | (left >= right))
+                & decision_due(lc, state.time, params.dt, n))
+    right_ok, left_ok = ok[0] & eligible & (margin[0] > 0.0), ok[1] & eligible & (margin[1] > 0.0)
+    go_left = left_ok & (~right_ok | (margin[1] >= margin[0]))
     go = go_left | right_ok
     row = jnp.where(go_left, 2, 0)
-    margin = jnp.where(go_left, left, right)
+    best = jnp.where(go_left, margin[1], margin[0])
     gap_id = ((state.lane + row - 1) * (n + 1) + jnp.take_along_axis(nb.leader, row[None], 0)[0]
               + 1)
-    go = go & _wins(gap_id, margin, go, network.num_lanes * (n + 1))
+    go = go & _wins(gap_id, best, go, network.num_lanes * (n + 1))
     lane = jnp.where(go, state.lane + row - 1, state.lane).astype(state.lane.dtype)
     memory = mem.replace(last_change=jnp.where(go, state.time, mem.last_change),
                          count=mem.count + jnp.sum(go, dtype=jnp.int32))
