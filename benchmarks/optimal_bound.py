@@ -99,6 +99,14 @@ def markdown(rows: list) -> str:
                       f"{r['iterations']} steps in {r['wall_s']:.0f} s")
         lines.append(f"| {r['drive']} | {r['controller']} | {r['distance_km']:.2f} | "
                      f"{r['mpg_av']:.2f} | {r['mpg_all']:.2f}{gain} | {notes} |")
+    drives = sorted({r["drive"] for r in rows})
+    for controller in ("human", "expert", "bound"):
+        mine = [r for r in rows if r["controller"] == controller]
+        mean = {k: sum(r[k] for r in mine) / len(mine)
+                for k in ("distance_km", "mpg_av", "mpg_all")}
+        lines.append(f"| **average ({len(drives)} drives)** | {controller} | "
+                     f"{mean['distance_km']:.2f} | {mean['mpg_av']:.2f} | {mean['mpg_all']:.2f} "
+                     "| |")
     return "\n".join(lines)
 
 
