@@ -17,7 +17,7 @@ from trafjax.validation import ValidationError, format_value, validate
 
 ALGORITHMS = sorted(experiments.ALGORITHMS)
 EXPERIMENT = {"ppo": "ppo_ring", "trpo": "trpo_ring", "td3": "td3_ring", "es": "es_ring",
-              "ars": "ars_ring", "hierarchy": "cher_ring"}
+              "ars": "ars_ring", "hierarchy": "cher_ring", "imitation": "dagger_i24"}
 """One shipped experiment per algorithm, for the override tests."""
 
 NAN, INF = float("nan"), float("inf")
@@ -50,6 +50,10 @@ OWN = {
                   ("cooperative_gain", -0.01), ("delta", NAN), ("lambda_lr", 0.0),
                   ("worker_obs_size", -1), ("frozen_worker_seed", -1), ("buffer_size", 10),
                   ("critic_hidden", (0,)), ("tau", 0.0)],
+    "imitation": [("variant", "gail"), ("num_iterations", 0), ("expert_rollouts", -1),
+                  ("rollouts_per_iter", 0), ("updates_per_iter", 0), ("batch_size", 0),
+                  ("buffer_size", 0), ("sample_every", 0), ("beta", 1.5), ("dropout", 1.0),
+                  ("dropout", -0.1), ("hidden", (0,))],
 }
 """(field, bad value) of each algorithm's own fields, including its cross-field rules."""
 
