@@ -4,7 +4,8 @@
 
 The 22-vehicle all-human IDM ring (noise 0.2, dt 0.1), ``batch`` rings vmapped inside one
 ``lax.scan`` of ``steps`` steps, with the cap on and off; best of 5 calls each, interleaved, so
-both see the same machine load. Prints vehicle-steps/s for each.
+both see the same machine load. Prints vehicle-steps/s for each. (``ring_step_profile.py``
+times the same program across noise generators too.)
 """
 
 from __future__ import annotations
@@ -13,24 +14,9 @@ import argparse
 import time
 
 import jax
+from ring_step_profile import program
 
 from trafjax.sim import scenarios
-
-
-def program(scenario, human_failsafe: bool, batch: int, steps: int):
-    sim = scenario.sim.replace(human_failsafe=human_failsafe)
-
-    def run(params, key):
-        states = jax.vmap(lambda k: scenario.init(params))(jax.random.split(key, batch))
-
-        def body(s, k):
-            step = jax.vmap(lambda s, k: sim.step(params, s, k))
-            return step(s, jax.random.split(k, batch)), None
-
-        final, _ = jax.lax.scan(body, states, jax.random.split(key, steps))
-        return final.position.sum()
-
-    return jax.jit(run)
 
 
 def main() -> None:
@@ -40,14 +26,15 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=500)
     args = p.parse_args()
     scenario, params = scenarios.ring(22, 0, 260.0, av_controller="human")
-    runs = {on: program(scenario, on, args.batch, args.steps) for on in (True, False)}
+    runs = {on: program(scenario, params, "threefry", on, args.batch, args.steps)
+            for on in (True, False)}
     for run in runs.values():
-        run(params, jax.random.PRNGKey(0)).block_until_ready()
+        run(jax.random.PRNGKey(0)).block_until_ready()
     best = dict.fromkeys(runs, float("inf"))
     for rep in range(5):
         for on, run in runs.items():
             t = time.perf_counter()
-            run(params, jax.random.PRNGKey(rep)).block_until_ready()
+            run(jax.random.PRNGKey(rep)).block_until_ready()
             best[on] = min(best[on], time.perf_counter() - t)
     for on, seconds in best.items():
         rate = args.batch * args.steps * scenario.num_slots / seconds
