@@ -66,7 +66,7 @@ def test_each_slot_is_driven_by_its_own_controller():
         assert float(new.accel[slot]) == pytest.approx(max(a, -v[slot] / dt), abs=1e-5), slot
     others = np.setdiff1d(np.arange(22), list(MIXED))
     np.testing.assert_array_equal(np.asarray(new.accel)[others], np.asarray(human.accel)[others])
-    assert int(new.pi.count) == 1 and float(new.pi.v_cmd[14]) == pytest.approx(pi, rel=1e-5)
+    assert int(new.pi.count) == 1 and float(new.pi.v_cmd[14]) == pytest.approx(float(pi), rel=1e-5)
 
 
 def test_controllers_outside_the_set_drive_as_humans_and_cost_nothing():
