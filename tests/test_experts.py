@@ -44,7 +44,8 @@ def test_global_expert_check_values(gap, v_lead, a_lead, expected):
 
 
 def test_downstream_follower_stopper_check_value():
-    # parameters.md: gap recovery, U 5, v 4, h 10, v_l 5 -> 5.016; U is the downstream mean here
+    # thesis eq. 5.3 (gap recovery, c = 0.001): U 5, v 4, h 10, v_l 5 -> 5.016;
+    # U is the downstream mean here
     fs = models.follower_stopper_gap_recovery()
     v_cmd = experts.downstream_follower_stopper_speed(fs, 4.0, 5.0, 10.0, 5.0)
     assert float(v_cmd) == pytest.approx(5.016, abs=1e-5)
