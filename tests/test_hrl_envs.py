@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import trafjax.envs
-from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
+from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv, observed_gap
 from trafjax.sim.state import AV
 
 
@@ -146,8 +146,8 @@ def test_highway_rollout(highway_env):
         order = np.flatnonzero(av)[np.argsort(-x[av])][:5]
         feats = o[-1].reshape(5, 3)
         for k, slot in enumerate(order):
-            np.testing.assert_allclose(feats[k], [v[slot], s.leader_speed[slot], s.gap[slot]],
-                                       rtol=1e-6)
+            gap = min(float(s.gap[slot]) / 20.0, 5.0)  # the thesis code's gap feature
+            np.testing.assert_allclose(feats[k], [v[slot], s.leader_speed[slot], gap], rtol=1e-6)
         assert np.all(feats[len(order):] == 0.0)
 
 
@@ -184,3 +184,9 @@ def test_highway_no_recompile(highway_env):
                    control_min=400.0)
     jstep(jax.random.PRNGKey(1), state, jnp.zeros(5), p2)
     assert len(traces) == 1
+
+
+def test_highway_observed_gap_is_the_thesis_codes_scaled_and_capped_gap():
+    # min(gap / 20 m, 5): 10 m -> 0.5, 100 m -> 5 (the cap), the free road's 1e4 m -> 5
+    got = np.asarray(observed_gap(jnp.asarray([0.0, 10.0, 60.0, 100.0, 1e4])))
+    np.testing.assert_allclose(got, [0.0, 0.5, 3.0, 5.0, 5.0], rtol=1e-6)

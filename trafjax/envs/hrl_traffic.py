@@ -7,8 +7,9 @@ Both follow the functional API of ``ring-v0`` and add what a manager/worker hier
   desired speed, so these are the ``v_ego`` entries of the newest frame.
 - ``goal_space(params) -> Box``: the range of an (absolute) goal, in m/s.
 
-Observations are raw SI units (speeds m/s, gaps m, no normalisation), a stack of the 5 most
-recent frames flattened oldest first (newest frame last); at reset every frame equals the first
+Observations are a stack of the 5 most recent frames flattened oldest first (newest frame last),
+speeds in m/s; the ring's gaps in m, the highway's as ``observed_gap`` (gap / 20 m, capped at 5)
+like the thesis's code; at reset every frame equals the first
 observation. The frame history is part of the env state (``frames``), so no ``FrameStack`` wrapper
 is needed (do not add one). Actions are in [-1, 1] and are scaled inside ``step`` by the AV
 acceleration bound (``SimParams.av_accel_max`` for a >= 0, ``-av_accel_min`` for a < 0; 0.5 m/s^2
@@ -50,6 +51,8 @@ from trafjax.validation import (
 NUM_FRAMES = 5
 RING_FEATURES = 5  # v_ego, v_lead, gap_lead, v_follow, gap_follow
 HIGHWAY_FEATURES = 3  # v_ego, v_lead, gap_lead
+GAP_SCALE = 20.0  # m: the highway's observed gap is gap / GAP_SCALE ...
+GAP_CAP = 5.0  # ... capped here (100 m and beyond: 5), as h-baselines' highway observation
 
 RewardForm = Literal["n_mean_sq", "mean_sq"]
 
@@ -73,6 +76,13 @@ def _outcome(env, state, reward, info: dict, bad_actions):
     truncated = (state.t >= env.horizon) & ~terminated
     info = {**info, "numerically_invalid": traffic.invalid, "invalid_actions": bad_actions}
     return frames.reshape(-1), state, reward, terminated, truncated, info
+
+
+def observed_gap(gap):
+    """The highway's gap feature: min(gap / 20 m, 5), dimensionless. The leader of the most
+    downstream vehicle is ``FREE_GAP`` (1e4 m) away; raw, that outlier would swamp the running
+    observation normaliser's statistics of every other gap."""
+    return jnp.minimum(gap / GAP_SCALE, GAP_CAP)
 
 
 def _push_frame(frames, obs):
@@ -295,12 +305,13 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
     A centralised policy controls ``num_controlled`` = 5 AV slots: the 5 most downstream active
     AVs (``jax.lax.top_k`` over positions masked by kind == AV & active), ordered downstream
     first. Observation (75,) = 5 frames (oldest first) of, per controlled AV, [v_ego (m/s),
-    v_lead (m/s), gap_lead (m)], zero where fewer than 5 AVs are present; a vehicle with nothing
-    ahead sees ``v_lead = v_ego`` and gap ``FREE_GAP`` (1e4 m). Action (5,) in [-1, 1] scaled by
-    the 0.5 m/s^2 bound, entries for padding ignored. AVs beyond the 5 controlled ones drive as
-    humans (IDM with noise). Reward: mean speed (m/s) of the active vehicles whose position lies in
-    [control_min, control_max] = [500, 2300] m, 0 when there are none; a collision gives reward 0
-    and terminates. Goal: desired speeds of the 5 AV slots in [0, 20] m/s.
+    v_lead (m/s), ``observed_gap(gap_lead)`` (min(gap / 20 m, 5))], zero where fewer than 5 AVs
+    are present; a vehicle with nothing ahead sees ``v_lead = v_ego`` and gap 5 (the cap).
+    Action (5,) in [-1, 1] scaled by the 0.5 m/s^2 bound, entries for padding ignored. AVs beyond
+    the 5 controlled ones drive as humans (IDM with noise). Reward: mean speed (m/s) of the
+    active vehicles whose position lies in [control_min, control_max] = [500, 2300] m, 0 when
+    there are none; a collision gives reward 0 and terminates. Goal: desired speeds of the 5
+    AV slots in [0, 20] m/s.
     """
 
     num_slots: int = checked(200, POSITIVE_INT)
@@ -353,10 +364,11 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
         return slots.astype(jnp.int32), jnp.isfinite(values)
 
     def frame(self, traffic: TrafficState) -> jnp.ndarray:
-        """One frame (3 K,): per controlled AV [v_ego, v_lead, gap_lead], zeros for padding."""
+        """One frame (3 K,): per controlled AV [v_ego, v_lead, observed_gap(gap_lead)], zeros for
+        padding."""
         slots, valid = self.controlled(traffic)
-        f = jnp.stack([traffic.speed[slots], traffic.leader_speed[slots], traffic.gap[slots]],
-                      axis=-1)
+        f = jnp.stack([traffic.speed[slots], traffic.leader_speed[slots],
+                       observed_gap(traffic.gap[slots])], axis=-1)
         return jnp.where(valid[:, None], f, 0.0).reshape(-1).astype(jnp.float32)
 
     def reward(self, params: HighwayHRLParams, traffic: TrafficState) -> jnp.ndarray:
