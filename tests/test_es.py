@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from trafjax.rl import ars, es
+from trafjax.rl import ars, es, population
 from trafjax.rl.normalize import RunningStats
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -25,7 +25,7 @@ def mean_return(act, episodes=64, seed=123):
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
 
     def episode(key):
-        return es.run_episode(ENV, ENV_PARAMS, act, key, ENV.horizon, jnp.zeros(2))[0]
+        return population.run_episode(ENV, ENV_PARAMS, act, key, ENV.horizon, jnp.zeros(2))[0]
 
     return float(jnp.mean(jax.jit(jax.vmap(episode))(keys)))
 
@@ -46,7 +46,7 @@ def test_antithetic_gradient_points_to_optimum(rank):
     target, theta, sigma, n = jax.random.normal(k_t, (10,)), jnp.zeros(10), 0.1, 400
     noise = jax.random.normal(k_eps, (n, 10))
     f = jax.vmap(lambda x: -jnp.sum((x - target) ** 2))
-    members = es.antithetic_members(theta, noise, sigma)
+    members = population.antithetic_members(theta, noise, sigma)
     values = f(members[:-1])
     if rank:
         values = es.centered_ranks(values)
@@ -67,8 +67,8 @@ def test_episode_masks_steps_after_the_end():
     """Past PointMass's truncation at 100 steps nothing more is counted."""
     act = lambda obs: -obs[:1]  # noqa: E731
     key, shift = jax.random.PRNGKey(3), jnp.zeros(2)
-    ret_100, m_100 = es.run_episode(ENV, ENV_PARAMS, act, key, 100, shift)
-    ret_150, m_150 = es.run_episode(ENV, ENV_PARAMS, act, key, 150, shift)
+    ret_100, m_100 = population.run_episode(ENV, ENV_PARAMS, act, key, 100, shift)
+    ret_150, m_150 = population.run_episode(ENV, ENV_PARAMS, act, key, 150, shift)
     assert float(m_100.count) == float(m_150.count) == 100.0
     np.testing.assert_allclose(ret_150, ret_100, rtol=1e-6)
     np.testing.assert_allclose(m_150.sum_sq, m_100.sum_sq, rtol=1e-6)
@@ -79,9 +79,9 @@ def test_obs_stats_from_moments_match_batch_update():
     x = jax.random.normal(jax.random.PRNGKey(4), (50, 3)) * 2.0 + 5.0
     keep = jnp.arange(50) % 3 != 0
     stats = RunningStats.create(3).update(x[:7] + 1.0)
-    add = lambda row, w: es.Moments.zeros(3).add(row, stats.mean, w)  # noqa: E731
+    add = lambda row, w: population.Moments.zeros(3).add(row, stats.mean, w)  # noqa: E731
     moments = jax.vmap(add)(x, keep.astype(jnp.float32)).total()
-    merged = es.update_obs_stats(stats, moments)
+    merged = population.update_obs_stats(stats, moments)
     expected = stats.update(x[np.asarray(keep)])
     for got, want in zip(jax.tree.leaves(merged), jax.tree.leaves(expected), strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-4)

@@ -25,7 +25,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from trafjax.rl.actions import box_bounds, scale_action
-from trafjax.rl.es import (
+from trafjax.rl.normalize import RunningStats
+from trafjax.rl.population import (
     PopulationBudget,
     antithetic_members,
     evaluate_population,
@@ -33,7 +34,6 @@ from trafjax.rl.es import (
     population_keys,
     population_metrics,
 )
-from trafjax.rl.normalize import RunningStats
 from trafjax.rl.trainer import Trainer, check_config_type, hyperparameters
 from trafjax.validation import POSITIVE, POSITIVE_INT, checked, fail
 

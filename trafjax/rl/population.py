@@ -1,0 +1,136 @@
+"""What the population methods (ES, ``trafjax.rl.es``, and ARS, ``trafjax.rl.ars``) share:
+the env-step budget of an iteration, antithetic members with common-random-number episode keys,
+batched fixed-length episodes, and observation statistics from the visited states (``Moments``
+merged into ``RunningStats``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from trafjax.rl.normalize import RunningStats
+from trafjax.rl.trainer import AlgorithmConfig
+
+
+class PopulationBudget(AlgorithmConfig):
+    """Mixin for population configs (``num_directions`` antithetic pairs, ``episodes_per_member``
+    episodes of ``episode_length`` steps): env steps per iteration."""
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return population_steps(self.num_directions, self.episodes_per_member,
+                                self.episode_length)
+
+
+def population_steps(num_directions: int, episodes_per_member: int, episode_length: int) -> int:
+    """Env steps of the 2N perturbed members' episodes in one iteration (the unperturbed policy's
+    evaluation episodes are not counted)."""
+    return 2 * num_directions * episodes_per_member * episode_length
+
+
+@struct.dataclass
+class Moments:
+    """Masked sums of visited observations x, shifted by a reference c (the running mean, for
+    float32 accuracy): ``count`` = sum w, ``sum`` = sum w (x - c), ``sum_sq`` = sum w (x - c)^2."""
+
+    count: jnp.ndarray  # (...,)
+    sum: jnp.ndarray  # (..., obs_dim)
+    sum_sq: jnp.ndarray  # (..., obs_dim)
+
+    @classmethod
+    def zeros(cls, obs_dim: int) -> Moments:
+        return cls(jnp.zeros(()), jnp.zeros(obs_dim), jnp.zeros(obs_dim))
+
+    def add(self, obs, shift, weight) -> Moments:
+        """Add one observation (obs_dim,) with a 0/1 ``weight``."""
+        d = jnp.where(weight, obs - shift, 0.0)
+        return Moments(self.count + weight, self.sum + d, self.sum_sq + d**2)
+
+    def total(self) -> Moments:
+        """Sum over all leading axes."""
+        return Moments(jnp.sum(self.count), self.sum.reshape(-1, self.sum.shape[-1]).sum(0),
+                       self.sum_sq.reshape(-1, self.sum_sq.shape[-1]).sum(0))
+
+
+def update_obs_stats(stats: RunningStats, moments: Moments) -> RunningStats:
+    """Merge observations summarised by ``moments`` (shifted by ``stats.mean``) into ``stats``
+    (Chan et al. parallel update, as ``RunningStats.update`` does for a batch)."""
+    n = moments.count
+    delta = moments.sum / jnp.maximum(n, 1.0)  # batch mean - stats.mean
+    batch_var = jnp.maximum(moments.sum_sq / jnp.maximum(n, 1.0) - delta**2, 0.0)
+    total = stats.count + n
+    mean = stats.mean + delta * n / total
+    m2 = stats.var * stats.count + batch_var * n + delta**2 * stats.count * n / total
+    return RunningStats(mean, m2 / total, total)
+
+
+def merge_perturbed_obs(stats: RunningStats, moments: Moments) -> RunningStats:
+    """``stats`` updated with the observations of the 2N perturbed members, from the (2N + 1, E)
+    ``moments`` of ``evaluate_population`` (the unperturbed member, last, is left out)."""
+    return update_obs_stats(stats, jax.tree.map(lambda m: m[:-1], moments).total())
+
+
+def antithetic_members(center, noise, scale):
+    """Members [center + scale noise_i (N), center - scale noise_i (N), center]: (2N + 1, ...)
+    from ``center`` (...) and ``noise`` (N, ...)."""
+    return jnp.concatenate([center + scale * noise, center - scale * noise, center[None]])
+
+
+def population_keys(key, num_directions: int, episodes_per_member: int):
+    """Episode keys (2N + 1, E) matching ``antithetic_members``: the two members of pair i share
+    row i (common random numbers); the last row, for the unperturbed policy, is its own."""
+    k_pairs, k_center = jax.random.split(key)
+    pairs = jax.random.split(k_pairs, (num_directions, episodes_per_member))
+    center = jax.random.split(k_center, (1, episodes_per_member))
+    return jnp.concatenate([pairs, pairs, center])
+
+
+def run_episode(env, env_params, act: Callable, key, length: int, shift):
+    """One episode of ``act(obs) -> action`` (env units), exactly ``length`` steps under
+    ``lax.scan``; rewards and observations after termination or truncation are masked out.
+
+    Returns (undiscounted return (), ``Moments`` of the observations actions were taken in,
+    shifted by ``shift`` (obs_dim,))."""
+    k_reset, k_steps = jax.random.split(key)
+    obs, env_state = env.reset(k_reset, env_params)
+
+    def body(carry, k):
+        obs, env_state, alive, ret, moments = carry
+        next_obs, env_state, reward, terminated, truncated, _ = env.step(
+            k, env_state, act(obs), env_params)
+        ret = ret + jnp.where(alive, reward, 0.0)
+        moments = moments.add(obs, shift, alive.astype(jnp.float32))
+        alive = alive & ~(terminated | truncated)
+        return (next_obs, env_state, alive, ret, moments), None
+
+    init = (obs, env_state, jnp.asarray(True), jnp.zeros(()), Moments.zeros(obs.shape[-1]))
+    (_, _, _, ret, moments), _ = jax.lax.scan(body, init, jax.random.split(k_steps, length))
+    return ret, moments
+
+
+def evaluate_population(env, env_params, apply: Callable, members, obs_stats: RunningStats,
+                        keys, length: int):
+    """Roll out every member for one episode per key, all in one ``vmap``.
+
+    ``apply(member, obs_stats, obs) -> action`` (env units); ``members``: pytree with a leading
+    axis P; ``keys``: (P, E). Returns (mean return over the E episodes (P,), ``Moments`` (P, E) of
+    each episode's observations, shifted by ``obs_stats.mean``)."""
+
+    def member_episode(member, key):
+        return run_episode(env, env_params, lambda obs: apply(member, obs_stats, obs), key,
+                           length, obs_stats.mean)
+
+    episodes = jax.vmap(jax.vmap(member_episode, in_axes=(None, 0)), in_axes=(0, 0))
+    returns, moments = episodes(members, keys)
+    return returns.mean(axis=1), moments
+
+
+def population_metrics(iteration, steps_per_iteration: int, returns, grad_norm):
+    """Metrics of one iteration from the (2N + 1,) member returns of ``antithetic_members``."""
+    return {"env_steps": (iteration + 1) * steps_per_iteration,
+            "mean_return": jnp.mean(returns[:-1]),
+            "policy_return": returns[-1],
+            "grad_norm": grad_norm}
