@@ -2,14 +2,17 @@
 
     python -m trafjax.simulate --scenario ring --length 260 --vehicles 22 --steps 3000 --seed 0 \
         --out runs/ring260
-    python -m trafjax.simulate --scenario multilane_ring --lanes 3 --out runs/multilane
+    python -m trafjax.simulate --scenario multilane_ring --lanes 3 --out runs/multilane \
+        --animate runs/multilane.gif --animate-window 0 500
 
 Writes ``trajectory.npz`` (``time`` (T,), ``position``, ``speed``, ``accel``, ``lane``, ``active``,
-``kind`` (T, N)), ``timespace.png``, ``speed.png`` and ``metrics.json`` into ``--out``, and prints
-the metrics (``--json`` for machine-readable output). Bad arguments (a NaN or negative length,
+``kind`` (T, N)), ``timespace.png``, ``speed.png``, on multi-lane roads ``timespace_lanes.png``
+(one time-space panel per lane) and ``metrics.json`` into ``--out``, and prints the metrics
+(``--json`` for machine-readable output). Bad arguments (a NaN or negative length,
 more vehicles than fit, ``--dt 0``, a malformed trajectory, ``--out`` at a file or at earlier
 outputs without ``--overwrite``) are refused with one line and exit status 2 before anything runs;
 a simulation whose state became non-finite exits 1 (its outputs are kept for inspection).
+``--animate run.gif`` also writes a top-down animation of the road (``trafjax.sim.animate``).
 """
 
 from __future__ import annotations
@@ -26,12 +29,12 @@ import numpy as np
 
 from trafjax import compile_cache
 from trafjax.fileio import atomic_path, write_text_atomic
-from trafjax.sim import energy, metrics, models, plot, scenarios
+from trafjax.sim import animate, energy, metrics, models, plot, scenarios
 from trafjax.sim.state import AV
 from trafjax.sim.step import rollout
 
 CONTROLLERS = ("human", "follower_stopper", "pi_saturation")
-OUTPUTS = ("trajectory.npz", "timespace.png", "speed.png", "metrics.json")
+OUTPUTS = ("trajectory.npz", "timespace.png", "timespace_lanes.png", "speed.png", "metrics.json")
 MAX_SEED = 2**31
 
 
@@ -68,6 +71,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="replace the outputs of an earlier simulation in --out")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--animate", type=Path, default=None, metavar="RUN.gif",
+                   help="also write a top-down animation of the road (one frame per second)")
+    p.add_argument("--animate-window", type=float, nargs=2, default=None, metavar=("X0", "X1"),
+                   help="the stretch of road animated, m (default: all of it)")
+    p.add_argument("--animate-fps", type=int, default=10, metavar="N",
+                   help="frames per second of the GIF")
     return p
 
 
@@ -119,6 +128,9 @@ def check_arguments(args) -> None:
     if earlier and not args.overwrite:
         raise ValueError(f"--out {args.out} already holds {', '.join(earlier)}; pass "
                          "--overwrite to replace them or choose another folder")
+    if args.animate is not None:
+        animate.check_path(args.animate, args.overwrite)
+        animate.check_fps(args.animate_fps)
 
 
 def with_av_speed(scenario, params, av_speed):
@@ -152,20 +164,28 @@ def summarize(frames, params, scenario, x_count) -> dict:
     return result
 
 
-def write_outputs(out: Path, frames, params, scenario_name: str, result: dict) -> None:
-    """``trajectory.npz``, the two figures and ``metrics.json``, each written atomically."""
+def write_outputs(out: Path, frames, layout: plot.RoadLayout, scenario_name: str,
+                  result: dict) -> dict:
+    """``trajectory.npz``, the figures and ``metrics.json``, each written atomically; returns
+    the trajectory arrays."""
     out.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(getattr(frames, k)) for k in
               ("time", "position", "speed", "accel", "lane", "active", "kind")}
     with atomic_path(out / "trajectory.npz") as tmp:
         np.savez_compressed(tmp, **arrays)
-    ring_length = float(params.road.length) if scenario_name.endswith("ring") else None
+    ring_length = layout.length if layout.ring else None
     title = f"{scenario_name}: mean speed {result['mean_speed']:.2f} m/s"
     plot.time_space_diagram(arrays["time"], arrays["position"], arrays["speed"], arrays["active"],
                             ring_length=ring_length, title=title, path=out / "timespace.png")
     plot.speed_plot(arrays["time"], arrays["speed"], arrays["active"],
                     highlight=arrays["kind"][0] == AV, title=title, path=out / "speed.png")
+    if layout.num_lanes > 1:
+        plot.lane_time_space_diagrams(arrays["time"], arrays["position"], arrays["speed"],
+                                      arrays["active"], arrays["lane"], layout,
+                                      marked=arrays["kind"] == AV, title=title,
+                                      path=out / "timespace_lanes.png")
     write_text_atomic(out / "metrics.json", json.dumps(result, indent=2))
+    return arrays
 
 
 def main(argv=None) -> int:
@@ -175,6 +195,8 @@ def main(argv=None) -> int:
     try:
         check_arguments(args)
         scenario, params = build_scenario(args)
+        layout = plot.RoadLayout.of(params.road, ring=scenario.sim.network.topology == "ring")
+        animate.check_window(args.animate_window, layout)
     except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))
     key = jax.random.PRNGKey(args.seed)
@@ -186,7 +208,10 @@ def main(argv=None) -> int:
     x_count = args.throughput_at if args.throughput_at is not None else 0.5 * params.road.length
     result = {"scenario": args.scenario, "steps": args.steps, "seed": args.seed,
               **summarize(frames, params, scenario, x_count), "wall_s": wall}
-    write_outputs(args.out, frames, params, args.scenario, result)
+    arrays = write_outputs(args.out, frames, layout, args.scenario, result)
+    if args.animate is not None:
+        animate.write_gif(args.animate, arrays, layout, window=args.animate_window,
+                          fps=args.animate_fps, title=f"{args.scenario}, seed {args.seed}")
     if result["numerically_invalid"]:
         print(f"error: the simulation became numerically invalid at t = "
               f"{first_invalid_time(frames):.1f} s (a non-finite position or speed); its "
@@ -198,6 +223,8 @@ def main(argv=None) -> int:
         for k, v in result.items():
             print(f"{k:>22}: {v:.4g}" if isinstance(v, float) else f"{k:>22}: {v}")
         print(f"{'written':>22}: {args.out}/trajectory.npz, timespace.png, speed.png")
+        if args.animate is not None:
+            print(f"{'animation':>22}: {args.animate}")
     return 0
 
 
