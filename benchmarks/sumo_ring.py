@@ -74,8 +74,9 @@ def _write_nodes(path: Path, radius: float) -> None:
     path.write_text("<nodes>\n" + "\n".join(lines) + "\n</nodes>\n")
 
 
-def _write_edges(path: Path, radius: float, length: float) -> None:
-    """Write four quarter-circle edges, each ``length / 4`` metres, speed limit ``MAX_SPEED``.
+def _write_edges(path: Path, radius: float, length: float, num_lanes: int = 1) -> None:
+    """Write four quarter-circle edges of ``num_lanes`` lanes, each ``length / 4`` metres, speed
+    limit ``MAX_SPEED``.
 
     Edge ``k`` runs counter-clockwise from node ``k`` to node ``k + 1``; its explicit ``length``
     attribute makes the lane length exact (the polyline chord would be slightly shorter).
@@ -85,50 +86,66 @@ def _write_edges(path: Path, radius: float, length: float) -> None:
         start = -math.pi / 2 + k * math.pi / 2
         shape = _arc_shape(radius, start, start + math.pi / 2)
         lines.append(
-            f'    <edge id="{name}" from="{name}" to="{EDGE_NAMES[(k + 1) % 4]}" numLanes="1"'
+            f'    <edge id="{name}" from="{name}" to="{EDGE_NAMES[(k + 1) % 4]}"'
+            f' numLanes="{num_lanes}"'
             f' speed="{MAX_SPEED}" length="{length / 4:.6f}" shape="{shape}"/>'
         )
     path.write_text("<edges>\n" + "\n".join(lines) + "\n</edges>\n")
 
 
-def _write_routes(path: Path, laps: int) -> None:
-    """Write the IDM vehicle type and one route per starting edge, repeated ``laps`` times.
+def idm_vtype(vtype_id: str = VEH_TYPE, params: dict = IDM_PARAMS, extra: str = "") -> str:
+    """SUMO ``vType`` element of the IDM with ``params`` (keys as ``IDM_PARAMS``; ``v0`` is the
+    vehicle's maximum speed, no speed deviation), vehicle length ``VEHICLE_LENGTH``; ``extra``
+    adds attributes (a lane-change model, ...)."""
+    p = params
+    return (
+        f'    <vType id="{vtype_id}" carFollowModel="IDM" maxSpeed="{p["v0"]}" tau="{p["T"]}"'
+        f' accel="{p["a"]}" decel="{p["b"]}" delta="{p["delta"]}" minGap="{p["s0"]}"'
+        f' length="{VEHICLE_LENGTH}" speedDev="0" speedFactor="1"{extra}/>'
+    )
+
+
+def _write_routes(path: Path, laps: int, vtypes: tuple[str, ...] | None = None) -> None:
+    """Write the vehicle types (default: ``idm_vtype()``) and one route per starting edge,
+    repeated ``laps`` times.
 
     SUMO routes are finite, so each route lists the ring once and ``repeat`` re-runs it; the
     caller picks ``laps`` large enough that no vehicle reaches the end during the benchmark.
     """
-    p = IDM_PARAMS
-    vtype = (
-        f'    <vType id="{VEH_TYPE}" carFollowModel="IDM" maxSpeed="{p["v0"]}" tau="{p["T"]}"'
-        f' accel="{p["a"]}" decel="{p["b"]}" delta="{p["delta"]}" minGap="{p["s0"]}"'
-        f' length="{VEHICLE_LENGTH}" speedDev="0" speedFactor="1"/>'
-    )
     routes = []
     for k, name in enumerate(EDGE_NAMES):
         edges = " ".join(EDGE_NAMES[(k + i) % 4] for i in range(4))
         routes.append(f'    <route id="route_{name}" edges="{edges}" repeat="{laps}"/>')
-    path.write_text("<routes>\n" + "\n".join([vtype, *routes]) + "\n</routes>\n")
+    lines = [*(vtypes or (idm_vtype(),)), *routes]
+    path.write_text("<routes>\n" + "\n".join(lines) + "\n</routes>\n")
 
 
-def build_ring(workdir: Path, length: float, laps: int) -> tuple[Path, Path]:
-    """Build the ring network (``length`` metres) and routes in ``workdir``; return their paths."""
-    radius = length / (2 * math.pi)
-    nodes, edges = workdir / "ring.nod.xml", workdir / "ring.edg.xml"
-    net, routes = workdir / "ring.net.xml", workdir / "ring.rou.xml"
-    _write_nodes(nodes, radius)
-    _write_edges(edges, radius, length)
-    _write_routes(routes, laps)
+def netconvert(workdir: Path, name: str) -> Path:
+    """Run netconvert on ``workdir/name.nod.xml`` and ``.edg.xml``; return the ``.net.xml``."""
+    net = workdir / f"{name}.net.xml"
     cmd = [
         _netconvert_binary(),
-        "--node-files", str(nodes),
-        "--edge-files", str(edges),
+        "--node-files", str(workdir / f"{name}.nod.xml"),
+        "--edge-files", str(workdir / f"{name}.edg.xml"),
         "--output-file", str(net),
         "--no-internal-links", "true",
         "--no-turnarounds", "true",
         "--no-warnings", "true",
     ]  # fmt: skip
     subprocess.run(cmd, check=True, capture_output=True)
-    return net, routes
+    return net
+
+
+def build_ring(workdir: Path, length: float, laps: int, num_lanes: int = 1,
+               vtypes: tuple[str, ...] | None = None) -> tuple[Path, Path]:
+    """Build the ring network (``length`` metres, ``num_lanes`` lanes) and routes (vehicle types
+    ``vtypes``, default the IDM's) in ``workdir``; return their paths."""
+    radius = length / (2 * math.pi)
+    _write_nodes(workdir / "ring.nod.xml", radius)
+    _write_edges(workdir / "ring.edg.xml", radius, length, num_lanes)
+    routes = workdir / "ring.rou.xml"
+    _write_routes(routes, laps, vtypes)
+    return netconvert(workdir, "ring"), routes
 
 
 def _laps_needed(length: float, total_steps: int, dt: float) -> int:
@@ -136,8 +153,9 @@ def _laps_needed(length: float, total_steps: int, dt: float) -> int:
     return math.ceil(MAX_SPEED * total_steps * dt / length) + 2
 
 
-def _start_sumo(net: Path, routes: Path, dt: float) -> None:
-    """Start libsumo headless, deterministic, without teleports, logs or warnings."""
+def _start_sumo(net: Path, routes: Path, dt: float, *extra: str) -> None:
+    """Start libsumo headless, deterministic, without teleports, logs or warnings; ``extra``
+    are further command-line options."""
     import libsumo
 
     libsumo.start(
@@ -153,6 +171,7 @@ def _start_sumo(net: Path, routes: Path, dt: float) -> None:
             "--collision.action", "warn",
             "--default.speeddev", "0",
             "--seed", "0",
+            *extra,
         ]
     )  # fmt: skip
 
