@@ -29,7 +29,7 @@ import numpy as np
 
 from trafjax import compile_cache
 from trafjax.fileio import atomic_path, write_text_atomic
-from trafjax.sim import animate, energy, metrics, models, plot, scenarios
+from trafjax.sim import animate, energy, highways, metrics, models, plot, scenarios
 from trafjax.sim.state import AV
 from trafjax.sim.step import rollout
 
@@ -41,15 +41,18 @@ MAX_SEED = 2**31
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m trafjax.simulate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", choices=("ring", "multilane_ring", "open_road", "platoon"),
-                   default="ring")
+    p.add_argument("--scenario", choices=("ring", "multilane_ring", "open_road", "platoon",
+                                          *highways.SCENARIOS), default="ring")
     p.add_argument("--length", type=float, default=None,
                    help="ring circumference or road length, m (ring 260, multilane ring 1000, "
                         "open road 2800)")
     p.add_argument("--vehicles", type=int, default=None,
                    help="vehicles on the ring / platoon, slots on the open road (22, multilane "
                         "ring 66 / 250 / 200)")
-    p.add_argument("--lanes", type=int, default=3, help="lanes of the multilane ring")
+    p.add_argument("--lanes", type=int, default=None, help="lanes (multilane ring 3, i210 5)")
+    p.add_argument("--scale", type=int, default=1, help="bottleneck scaling factor N")
+    p.add_argument("--slow-speed", type=float, default=6.0,
+                   help="i210: speed limit of the last 100 m, m/s")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dt", type=float, default=None, help="s (ring and platoon 0.1, open road 0.4)")
@@ -61,7 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--av-speed", type=float, default=None,
                    help="FollowerStopper desired speed U, m/s (default: the ring's uniform-flow "
                         "speed, 15 elsewhere)")
-    p.add_argument("--inflow", type=float, default=2215.0, help="open road inflow, veh/h")
+    p.add_argument("--inflow", type=float, default=None,
+                   help="inflow, veh/h: open road 2215; i210 per lane 2050; merge main road 2000 "
+                        "(ramp 100); bottleneck total 2500 N")
     p.add_argument("--av-fraction", type=float, default=0.0, help="open road AV share of inflow")
     p.add_argument("--trajectory", type=Path, default=None,
                    help="platoon: folder with the leader's trajectory.csv (an I-24 drive)")
@@ -95,15 +100,18 @@ def build_scenario(args):
         scenario, params = scenarios.ring(given(args.vehicles, 22), args.num_av,
                                           given(args.length, 260.0), **extra, **sim_opts)
     elif args.scenario == "multilane_ring":
-        scenario, params = scenarios.multilane_ring(given(args.vehicles, 66), args.lanes,
+        scenario, params = scenarios.multilane_ring(given(args.vehicles, 66),
+                                                    given(args.lanes, 3),
                                                     given(args.length, 1000.0), args.num_av,
                                                     **extra, **sim_opts)
     elif args.scenario == "open_road":
         sim_opts["av_controller"] = args.av_controller if args.av_fraction else "human"
         scenario, params = scenarios.open_road(given(args.vehicles, 200),
                                                given(args.length, 2800.0),
-                                               inflow_rate=args.inflow,
+                                               inflow_rate=given(args.inflow, 2215.0),
                                                av_fraction=args.av_fraction, **extra, **sim_opts)
+    elif args.scenario in highways.SCENARIOS:
+        scenario, params = build_highway(args, {**extra, **sim_opts})
     else:
         if args.trajectory is None:
             raise ValueError("--scenario platoon needs --trajectory FOLDER (e.g. an I-24 drive)")
@@ -113,6 +121,21 @@ def build_scenario(args):
     params = with_av_speed(scenario, params, args.av_speed)
     scenario.check_params(params)
     return scenario, params
+
+
+def build_highway(args, options: dict):
+    """(scenario, params) of a multi-lane open road (``highways.SCENARIOS``)."""
+    options["av_controller"] = args.av_controller if args.av_fraction else "human"
+    options["av_fraction"] = args.av_fraction
+    if args.vehicles is not None:
+        options["num_slots"] = args.vehicles
+    if args.scenario == "i210":
+        road = {"length": given(args.length, 2400.0), "slow_speed": args.slow_speed,
+                "inflow_per_lane": given(args.inflow, 2050.0)}
+        return highways.i210(given(args.lanes, 5), **road, **options)
+    if args.scenario == "merge":
+        return highways.merge(main_inflow=given(args.inflow, 2000.0), **options)
+    return highways.bottleneck(args.scale, inflow=args.inflow, **options)
 
 
 def check_arguments(args) -> None:
@@ -158,6 +181,8 @@ def summarize(frames, params, scenario, x_count) -> dict:
         "collisions": jnp.sum(frames.collided),
         "min_speed": jnp.min(jnp.where(act, frames.speed, jnp.inf)),
         "lane_changes_per_vehicle_hour": metrics.lane_change_rate(frames.lane, act, dt),
+        "waiting_to_enter_mean": jnp.mean(frames.waiting),
+        "waiting_to_enter_final": frames.waiting[-1],
     }
     result = {k: float(v) for k, v in out.items()}
     result["numerically_invalid"] = bool(jnp.any(frames.invalid))
@@ -205,9 +230,15 @@ def main(argv=None) -> int:
     run = jax.jit(lambda p, s, k: rollout(scenario.sim, p, s, k, args.steps))
     final, frames = jax.block_until_ready(run(params, state, key))
     wall = time.perf_counter() - start
-    x_count = args.throughput_at if args.throughput_at is not None else 0.5 * params.road.length
+    share = 0.95 if args.scenario in highways.SCENARIOS else 0.5  # past the merges and drops
+    x_count = given(args.throughput_at, share * params.road.length)
     result = {"scenario": args.scenario, "steps": args.steps, "seed": args.seed,
               **summarize(frames, params, scenario, x_count), "wall_s": wall}
+    if final.entry is not None:  # multi-lane open road: a full road is reported, never hidden
+        result["slots_full_steps"] = int(final.entry.full_steps)
+        # lane changes as counted when made (a slot freed and refilled in one step is none)
+        hours = float(jnp.sum(frames.active)) * float(params.dt) / 3600.0
+        result["lane_changes_per_vehicle_hour"] = int(final.lane_memory.count) / max(hours, 1e-9)
     arrays = write_outputs(args.out, frames, layout, args.scenario, result)
     if args.animate is not None:
         animate.write_gif(args.animate, arrays, layout, window=args.animate_window,

@@ -15,8 +15,15 @@ b_safe 4 m/s^2 and a keep-right bias a_bias of 0.2 to 0.3 m/s^2. A change is ins
 
 Mandatory changes: a vehicle whose lane ends within ``mandatory_distance`` of it adds an urgency
 ``mandatory_gain (1 - d / mandatory_distance)`` to the incentive of moving towards a lane that
-runs further, and may not move to a lane that ends sooner. The lane's end is a stopped leader,
+runs further, and may not move to a lane that ends sooner (a lane k changes from a continuing
+one counts k times that distance: the outer lanes of a 4 -> 2 lane drop start twice as early,
+and a move between two lanes that end together is progress when it nears a continuing lane).
+On an open road a lane is open to changes only from ``RoadParams.lane_change_from`` on (an
+on-ramp runs beside the road until it joins). The lane's end is a stopped leader,
 so a vehicle that finds no safe gap slows and waits there.
+
+Courtesy (``yield_to_mergers``): a vehicle follows a merger ahead in the lane beside it, one
+that is deep in its mandatory zone, as if it were its leader, so that it can get in.
 
 Conflicts: two vehicles that pick the same gap (same target lane, same leader there) in one step
 would end up side by side; only the one with the larger incentive (ties: the higher slot) goes.
@@ -52,6 +59,7 @@ class LaneChangeParams(Validated):
     min_interval: float = checked(2.0, NON_NEGATIVE, "s")  # between two changes of one vehicle
     mandatory_distance: float = checked(200.0, POSITIVE, "m")  # lane end: urgency starts here
     mandatory_gain: float = checked(3.0, NON_NEGATIVE, "m/s^2")  # urgency at the lane end
+    courtesy: float = checked(0.5, FRACTION)  # yield to a merger ahead whose end ratio is below
 
 
 @struct.dataclass
@@ -145,32 +153,51 @@ def _gains(accel_fn, network: Network, params, state: TrafficState, nb: Neighbou
 
 
 def _lane_allows(network: Network, road, lc: LaneChangeParams, state: TrafficState, offset: int):
-    """(N,) bool: the lane ``offset`` away exists beside the vehicle, and on an open road does
-    not end within ``mandatory_distance`` unless it runs further than the vehicle's own lane
-    (which, once the own lane ends within that distance, is the only way allowed)."""
+    """(N,) bool: the lane ``offset`` away exists beside the vehicle; on an open road both lanes
+    are open to changes there (``lanes.change_open_at``) and the target is not in its own
+    mandatory zone (``_end_ratio`` < 1) unless it leads further than the vehicle's own lane
+    (which, once the own lane is in its mandatory zone, is the only way allowed)."""
     target = state.lane + offset
     exists = (target >= 0) & (target < network.num_lanes)
     if network.topology != "open":
         return exists
     x = state.position
-    own_end = lanes.distance_to_end(road, state.lane, x)
-    target_end = lanes.distance_to_end(road, target, x)
     exists &= lanes.lane_open_at(road, target, x, x - state.length)
-    better = target_end > own_end
-    return exists & jnp.where(own_end < lc.mandatory_distance, better,
-                              target_end >= lc.mandatory_distance)
+    exists &= lanes.change_open_at(road, state.lane, x) & lanes.change_open_at(road, target, x)
+    return exists & jnp.where(_end_ratio(road, lc, state.lane, x) < 1.0,
+                              _leads_further(road, state, offset),
+                              _end_ratio(road, lc, target, x) >= 1.0)
+
+
+def _end_ratio(road, lc: LaneChangeParams, lane, x):
+    """(N,) distance from ``x`` to the end of ``lane`` over the distance at which mandatory
+    changes out of it begin, ``mandatory_distance`` x its ``lanes.hops_to_longer`` (a lane two
+    changes from a continuing one starts twice as early); below 1 its vehicles must leave."""
+    hops = lanes.hops_to_longer(road)[jnp.clip(lane, 0, road.lane_end.shape[-1] - 1)]
+    return lanes.distance_to_end(road, lane, x) / (lc.mandatory_distance * hops)
+
+
+def _leads_further(road, state: TrafficState, offset: int):
+    """(N,) bool: the lane ``offset`` away ends later than the own lane, or at the same place
+    but fewer changes from a lane that runs further."""
+    x, own, target = state.position, state.lane, state.lane + offset
+    hops = lanes.hops_to_longer(road)
+    num_lanes = road.lane_end.shape[-1]
+    own_end = lanes.distance_to_end(road, own, x)
+    target_end = lanes.distance_to_end(road, target, x)
+    fewer = hops[jnp.clip(target, 0, num_lanes - 1)] < hops[jnp.clip(own, 0, num_lanes - 1)]
+    return (target_end > own_end) | ((target_end == own_end) & fewer)
 
 
 def _urgency(network: Network, road, lc: LaneChangeParams, state: TrafficState, offset: int):
-    """(N,) m/s^2 added to the incentive of a move towards a lane that runs further than the
-    vehicle's own, which ends ``d`` ahead: ``mandatory_gain (1 - d / mandatory_distance)+``."""
+    """(N,) m/s^2 added to the incentive of a move towards a lane that leads further than the
+    vehicle's own (``_leads_further``): ``mandatory_gain (1 - _end_ratio)+`` (with one change to
+    make, ``mandatory_gain (1 - d / mandatory_distance)+`` for the own lane ending ``d`` ahead)."""
     if network.topology != "open":
         return jnp.zeros_like(state.position)
-    x = state.position
-    own_end = lanes.distance_to_end(road, state.lane, x)
-    better = lanes.distance_to_end(road, state.lane + offset, x) > own_end
-    urgency = lc.mandatory_gain * jnp.clip(1.0 - own_end / lc.mandatory_distance, 0.0, 1.0)
-    return jnp.where(better, urgency, 0.0)
+    ratio = _end_ratio(road, lc, state.lane, state.position)
+    urgency = lc.mandatory_gain * jnp.clip(1.0 - ratio, 0.0, 1.0)
+    return jnp.where(_leads_further(road, state, offset), urgency, 0.0)
 
 
 def change_lanes(accel_fn, network: Network, params, state: TrafficState) -> TrafficState:
@@ -185,8 +212,11 @@ def change_lanes(accel_fn, network: Network, params, state: TrafficState) -> Tra
     nb = find_neighbours(network, road, state)
     margin, ok = _gains(accel_fn, network, params, state, nb)
     margin = margin + jnp.stack([_urgency(network, road, lc, state, d) for d in (-1, 1)])
+    due = decision_due(lc, state.time, params.dt, n)
+    if network.topology == "open":  # a vehicle that must leave its lane decides every step
+        due |= _end_ratio(road, lc, state.lane, state.position) < 1.0
     eligible = (state.active & mem.allowed & (state.time - mem.last_change >= lc.min_interval)
-                & decision_due(lc, state.time, params.dt, n))
+                & due)
     right_ok, left_ok = ok[0] & eligible & (margin[0] > 0.0), ok[1] & eligible & (margin[1] > 0.0)
     go_left = left_ok & (~right_ok | (margin[1] >= margin[0]))
     go = go_left | right_ok
@@ -210,3 +240,26 @@ def _wins(group, score, member, num_groups: int):
     first = jnp.full(num_groups, -1).at[group].max(jnp.where(top, slot, -1))
     return top & (slot == first[group])
 
+
+
+def yield_to_mergers(network: Network, params, state: TrafficState):
+    """Gap (m) and leader speed (m/s) each vehicle drives by on an open multi-lane road: its
+    own, or that of the nearest vehicle ahead in an adjacent lane that must merge into its lane
+    (its lane leads less far, ``_leads_further``), may change there (``lanes.change_open_at``)
+    and is deep in its mandatory zone (``_end_ratio`` < ``courtesy``), where that is closer:
+    the follower opens a gap for it, as SUMO's junctions and Flow's zipper merges make the main
+    road do; without it a merger that slowed at its lane's end would wait for a gap that the
+    safe-braking rule never grants in dense traffic. (N,) each; ``params``: ``SimParams``."""
+    road, lc = params.road, params.lane_change
+    nb = find_neighbours(network, road, state)
+    must = (_end_ratio(road, lc, state.lane, state.position) < lc.courtesy) & state.active
+    must &= lanes.change_open_at(road, state.lane, state.position)
+    gap, v_lead = state.gap, state.leader_speed
+    for row in (0, 2):
+        m = nb.leader[row]
+        toward_me = _leads_further(road, state, -OFFSETS[row])  # (N,): the slot's move to me
+        merger = (m != NO_LEADER) & must[m] & toward_me[m] & (nb.leader_gap[row] > 0.0)
+        closer = merger & (nb.leader_gap[row] < gap)
+        gap = jnp.where(closer, nb.leader_gap[row], gap)
+        v_lead = jnp.where(closer, nb.leader_speed[row], v_lead)
+    return gap, v_lead

@@ -57,7 +57,9 @@ def road_from_segments(segments: tuple[Segment, ...], **fields) -> tuple[int, Ro
 
     ``length`` is the sum of the segment lengths, one speed-limit segment per ``Segment``,
     ``lane_start`` / ``lane_end`` (L,) where each lane begins and ends (m); ``fields`` are the other
-    ``RoadParams`` fields (inflow, ...). A lane that stops and begins again is refused.
+    ``RoadParams`` fields (inflow, ...); ``lane_change_from`` defaults to ``lane_start`` (a
+    lane can be changed into and out of from where it begins). A lane that stops and begins
+    again is refused.
     """
     if not segments:
         raise ValidationError("a road needs at least one segment")
@@ -78,13 +80,14 @@ def road_from_segments(segments: tuple[Segment, ...], **fields) -> tuple[int, Ro
     if missing:
         raise ValidationError(f"lanes {missing} are held by no segment: number lanes "
                               "contiguously from 0 (the rightmost)")
+    fields.setdefault("lane_change_from", lane_start)
     road = RoadParams(
         length=float(starts[-1]),
         limit_starts=jnp.asarray(starts[:-1], jnp.float32),
         limit_speeds=jnp.asarray([s.speed for s in segments], jnp.float32),
         lane_start=jnp.asarray(lane_start, jnp.float32),
         lane_end=jnp.asarray(lane_end, jnp.float32),
-        **fields,
+        **{**fields, "lane_change_from": jnp.asarray(fields["lane_change_from"], jnp.float32)},
     )
     return num_lanes, road
 
@@ -108,6 +111,23 @@ def distance_to_end(road: RoadParams, lane, x):
     ``FREE_GAP`` (the lane continues to the exit)."""
     k = jnp.clip(lane, 0, road.lane_start.shape[-1] - 1)
     return jnp.where(ends_early(road)[k], road.lane_end[k] - x, FREE_GAP)
+
+
+def hops_to_longer(road: RoadParams):
+    """(L,) int: lane changes from each lane to the nearest lane that runs further (L where
+    none does: the lanes that reach the exit). In Flow's 4 -> 2 lane drop lanes 2 and 3 both end
+    at 550 m, lane 2 is one change from lane 1 and lane 3 two, so a mandatory change from lane 3
+    to lane 2 is progress although both end at the same place."""
+    num_lanes = road.lane_end.shape[-1]
+    k = jnp.arange(num_lanes)
+    longer = road.lane_end[None, :] > road.lane_end[:, None]  # [k, j]: lane j runs further
+    return jnp.min(jnp.where(longer, jnp.abs(k[None, :] - k[:, None]), num_lanes), axis=1)
+
+
+def change_open_at(road: RoadParams, lane, x):
+    """Whether a vehicle at ``x`` (m) may change into or out of ``lane`` (int array, clipped to
+    [0, L)): x >= ``lane_change_from`` of that lane (a ramp joins the road only there)."""
+    return x >= road.lane_change_from[jnp.clip(lane, 0, road.lane_start.shape[-1] - 1)]
 
 
 def lane_end_obstacle(road: RoadParams, lane, x, gap, v_lead):

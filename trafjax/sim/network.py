@@ -69,8 +69,9 @@ class RoadParams(Validated):
     length: float = checked(260.0, Range(0.0, MAX_LENGTH, low_open=True), "m")  # ring / road
     limit_starts: jnp.ndarray = checked(lambda: jnp.zeros(1), NON_NEGATIVE, "m")  # (K,) increasing
     limit_speeds: jnp.ndarray = checked(lambda: jnp.full(1, 30.0), POSITIVE, "m/s")  # (K,)
-    inflow_rate: float = checked(0.0, Range(0.0, MAX_INFLOW), "veh/h")  # entering at x = 0
-    inflow_speed: float = checked(10.0, NON_NEGATIVE, "m/s")  # entry speed
+    inflow_rate: float = checked(0.0, Range(0.0, MAX_INFLOW), "veh/h")  # entering at x = 0;
+    # multi-lane open roads: per lane (L,), each entering at its lane's start (``sim.inflow``)
+    inflow_speed: float = checked(10.0, NON_NEGATIVE, "m/s")  # entry speed (per lane likewise)
     inflow_av_fraction: float = checked(0.0, FRACTION)  # share of inflow AVs, deterministic
     insert_min_gap: float = checked(2.0, NON_NEGATIVE, "m")  # entry needs gap >= this + h v_in
     insert_headway: float = checked(1.0, NON_NEGATIVE, "s")  # h
@@ -80,6 +81,9 @@ class RoadParams(Validated):
     leader_length: float = checked(5.0, NON_NEGATIVE, "m")
     lane_start: jnp.ndarray = checked(lambda: jnp.zeros(1), NON_NEGATIVE, "m")  # (L,) per lane
     lane_end: jnp.ndarray = checked(lambda: jnp.full(1, MAX_LENGTH), POSITIVE, "m")  # (L,)
+    lane_change_from: jnp.ndarray = checked(lambda: jnp.zeros(1), NON_NEGATIVE, "m")  # (L,):
+    # open roads: changes into or out of lane k only at x >= this (a ramp beside the road
+    # before it joins); rings ignore it
 
     def check(self):
         if self.limit_starts.shape != self.limit_speeds.shape:

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from trafjax.sim import controllers, models
+from trafjax.sim.inflow import EntryQueue
 from trafjax.sim.lane_change import LaneChangeParams, LaneMemory
 from trafjax.sim.network import MAX_LENGTH, Network, RoadParams, virtual_leader
 from trafjax.sim.state import AV, HUMAN, PIState, TrafficState
@@ -105,7 +106,7 @@ class Scenario:
         elif topology == "open":
             spacing = road.length / jnp.maximum(self.num_initial, 1)
             position = jnp.where(present, (slot - (n - self.num_initial)) * spacing, 0.0)
-            speed = jnp.where(present, road.inflow_speed, 0.0)
+            speed = jnp.where(present, jnp.min(road.inflow_speed), 0.0)  # per lane: lowest
         else:
             x_lead, v_lead = virtual_leader(road, 0.0)
             accel_fn = models.HUMAN_MODELS[self.sim.human_model][1]
@@ -114,9 +115,11 @@ class Scenario:
             speed = jnp.full(n, v_lead)
         kind = jnp.where(jnp.asarray(self.av_mask()), AV, HUMAN).astype(jnp.int32)
         num_lanes = self.sim.network.num_lanes
-        memory = None
+        memory = entry = None
         if num_lanes > 1:
             memory = LaneMemory.create((kind == HUMAN) | self.av_lane_changes)
+        if num_lanes > 1 and topology == "open":
+            entry = EntryQueue.create(num_lanes)
         state = TrafficState(
             position=position.astype(jnp.float32),
             speed=speed.astype(jnp.float32),
@@ -141,6 +144,7 @@ class Scenario:
             inflow_credit=jnp.zeros((), jnp.float32),
             insert_slot=jnp.asarray((n - self.num_initial - 1) % n, jnp.int32),
             lane_memory=memory,
+            entry=entry,
         )
         return update_leaders(self.sim.network, road, state)
 
@@ -177,15 +181,19 @@ def check_ring_fits(num_vehicles: int, length, name: str) -> None:
 
 
 def check_lanes(scenario: Scenario, params: SimParams) -> None:
-    """Refuse what a multi-lane scenario cannot run: lane extents of another lane count, an
-    inflow (per-lane inflows are not built yet), vehicles that do not fit in their lanes."""
+    """Refuse what a multi-lane scenario cannot run: lane extents, lane-change openings or
+    inflows (one number or one per lane) of another lane count, vehicles that do not fit in
+    their lanes."""
     network, road = scenario.sim.network, params.road
     if road.lane_start.shape[-1] != network.num_lanes:
         raise fail("road.lane_start", road.lane_start,
                    f"one start per lane ({network.num_lanes} lanes)")
-    if network.topology == "open" and float(np.max(road.inflow_rate)) > 0:
-        raise fail("road.inflow_rate", road.inflow_rate,
-                   "0 on a multi-lane road (per-lane inflows are not built yet)")
+    shapes = {"lane_change_from": [(network.num_lanes,)],
+              "inflow_rate": [(), (network.num_lanes,)], "inflow_speed": [(), (network.num_lanes,)]}
+    for name, allowed in shapes.items():
+        value = getattr(road, name)
+        if network.topology == "open" and np.shape(value) not in allowed:
+            raise fail(f"road.{name}", value, f"one number per lane ({network.num_lanes})")
     per_lane = -(-scenario.num_initial // network.num_lanes)
     check_ring_fits(per_lane, road.length, "road.length")
     spans = (np.all(np.asarray(road.lane_start) <= 0.0)

@@ -65,6 +65,8 @@ class TrafficState:
     insert_slot: jnp.ndarray  # () int32, the slot the next inflow vehicle takes
     lane_memory: Any = None  # multi-lane networks: lane_change.LaneMemory (permission, last
     # change, count); None on single-lane networks
+    entry: Any = None  # multi-lane open roads: inflow.EntryQueue (per-lane arrivals waiting to
+    # enter, capacity-full steps); None elsewhere
 
     @property
     def num_slots(self) -> int:

@@ -16,7 +16,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from trafjax.sim import controllers, lane_change, models, neighbours, noise
+from trafjax.sim import controllers, inflow, lane_change, models, neighbours, noise
+from trafjax.sim.inflow import inflow_is_av
 from trafjax.sim.network import Network, RoadParams, find_leaders, speed_limit_ahead
 from trafjax.sim.state import AV, HUMAN, TrafficState
 from trafjax.validation import NON_NEGATIVE, POSITIVE, Range, Validated, checked, fail
@@ -27,7 +28,6 @@ MAX_DT = 2.0  # s, the longest step accepted: the thesis's scenarios use 0.1 to 
 MAX_NOISE = 5.0  # m/s^2, the largest acceleration-noise std accepted (the thesis uses 0.2-0.3)
 NON_POSITIVE = Range(high=0.0)
 HUMAN_FAILSAFE_MARGIN = 0.01  # m: float32 rounding room, so a tight safe speed never overlaps
-AV_COUNT_SLACK = 1e-3  # vehicles: float32 rounding room in the every-k-th-vehicle AV rule
 
 
 @struct.dataclass
@@ -143,20 +143,28 @@ class Simulator:
     def step(self, params: SimParams, state: TrafficState, key, av_accel=None) -> TrafficState:
         """Advance by ``params.dt``. ``av_accel``: (N,) or scalar m/s^2, read for the slots whose
         controller is ``external`` (needed when ``external`` is in ``controller_set``)."""
-        accel = self.human_accel(params, state, key)
+        seen = state  # what the drivers follow: on a multi-lane open road mergers too
+        if self.network.topology == "open" and self.network.num_lanes > 1 and self.lane_changes:
+            gap, v_lead = lane_change.yield_to_mergers(self.network, params, state)
+            seen = state.replace(gap=gap, leader_speed=v_lead)
+        accel = self.human_accel(params, seen, key)
         if self.human_failsafe:
-            accel = models.apply_failsafe(accel, state.speed, state.leader_speed,
-                                          state.gap - HUMAN_FAILSAFE_MARGIN, params.dt)
+            accel = models.apply_failsafe(accel, seen.speed, seen.leader_speed,
+                                          seen.gap - HUMAN_FAILSAFE_MARGIN, params.dt)
         pi = state.pi
         others = self.controller_set[1:]
         if others:
-            av, driven, pi = controllers.controlled_accel(others, params, state, av_accel,
+            av, driven, pi = controllers.controlled_accel(others, params, seen, av_accel,
                                                           self.av_failsafe)
             accel = jnp.where(driven, av, accel)
         accel = jnp.where(state.active, accel, 0.0)
         state = integrate(state.replace(pi=pi), accel, params.dt)
-        state = apply_boundaries(self.network, params, state,
-                                 controllers.controller_id(self.av_controller))
+        av_id = controllers.controller_id(self.av_controller)
+        if self.network.topology == "open" and self.network.num_lanes > 1:
+            state = inflow.apply_lane_inflow(self.accel_fn, params,
+                                             apply_outflow(params.road, state), av_id)
+        else:
+            state = apply_boundaries(self.network, params, state, av_id)
         if self.network.num_lanes > 1 and self.lane_changes:
             state = lane_change.change_lanes(self.accel_fn, self.network, params, state)
         return update_leaders(self.network, params.road, state)
@@ -193,17 +201,6 @@ def apply_outflow(road: RoadParams, state: TrafficState) -> TrafficState:
         speed=jnp.where(exited, 0.0, state.speed),
         num_exited=state.num_exited + jnp.sum(exited, dtype=jnp.int32),
     )
-
-
-def inflow_is_av(k, fraction):
-    """Whether the k-th inflow vehicle (k = 1, 2, ...) is an AV for AV share ``fraction``: when
-    floor(k p + eps) > floor((k - 1) p + eps), eps = ``AV_COUNT_SLACK``. For p = 1/m that is
-    every m-th vehicle (1 in 25: k = 25, 50, ...); otherwise AVs are spread as evenly as
-    possible, floor(k p) of the first k. The slack absorbs float32 rounding of k p (without it
-    p = 1/41 made vehicle 42 the first AV)."""
-    k = jnp.asarray(k, jnp.float32)
-    return (jnp.floor(k * fraction + AV_COUNT_SLACK)
-            > jnp.floor((k - 1.0) * fraction + AV_COUNT_SLACK))
 
 
 def apply_inflow(params: SimParams, state: TrafficState,
@@ -278,11 +275,14 @@ class Frame:
     kind: jnp.ndarray
     collided: jnp.ndarray
     invalid: jnp.ndarray  # () bool, the state is numerically invalid (``TrafficState.invalid``)
+    waiting: jnp.ndarray  # () int32, vehicles waiting to enter (multi-lane inflows; else 0)
 
     @classmethod
     def of(cls, s: TrafficState) -> Frame:
+        waiting = (jnp.zeros((), jnp.int32) if s.entry is None
+                   else jnp.sum(s.entry.waiting, axis=-1, dtype=jnp.int32))
         return cls(s.time, s.position, s.speed, s.accel, s.lane, s.active, s.kind, s.collided,
-                   s.invalid)
+                   s.invalid, waiting)
 
 
 def rollout(sim: Simulator, params: SimParams, state: TrafficState, key, num_steps: int,
