@@ -36,7 +36,8 @@ def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
     driven by ``sim_options["av_controller"]`` (default ``external`` when there are AVs) and
     keeping their lane. ``lane_change_from`` (L,) m: where each lane opens to changes (default:
     its start). ``human`` / ``lane_change`` override fields of the human-model and
-    ``LaneChangeParams`` defaults; the other ``sim_options`` go to ``Simulator``.
+    ``LaneChangeParams`` defaults; the other ``sim_options`` go to ``Simulator``
+    (``merge_courtesy`` defaults to whether some lane ends before the exit).
     """
     fields = {} if lane_change_from is None else {"lane_change_from": lane_change_from}
     num_lanes, road = road_from_segments(
@@ -45,6 +46,7 @@ def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
     if num_lanes < 2:
         raise fail("lanes", num_lanes, ">= 2 (a single-lane road is scenarios.open_road)")
     sim_options.setdefault("av_controller", "external" if av_fraction > 0 else "human")
+    sim_options.setdefault("merge_courtesy", bool(np.any(np.asarray(road.lane_end) < road.length)))
     sim = Simulator(Network("open", num_slots, num_lanes=num_lanes), human_model=human_model,
                     **sim_options)
     params = SimParams(dt=dt, road=road, human=default_human(human_model, **(human or {})),

@@ -87,6 +87,9 @@ class Simulator:
     - ``pi_history_steps``: length of the PI controller's speed memory (38 s / dt in Flow).
     - ``lane_changes``: on multi-lane networks, let the vehicles change lanes
       (``lane_change.change_lanes``: MOBIL, mandatory changes at lane ends) after each move.
+    - ``merge_courtesy``: on multi-lane open roads with lane changes, followers yield to
+      mergers (``lane_change.yield_to_mergers``, one more neighbour search per step); a road
+      on which no lane ends early has no mergers and can turn it off.
     """
 
     network: Network
@@ -99,6 +102,7 @@ class Simulator:
     human_failsafe: bool = True
     pi_history_steps: int = 380
     lane_changes: bool = True
+    merge_courtesy: bool = True
 
     def __post_init__(self):
         if self.human_model not in models.HUMAN_MODELS:
@@ -144,7 +148,8 @@ class Simulator:
         """Advance by ``params.dt``. ``av_accel``: (N,) or scalar m/s^2, read for the slots whose
         controller is ``external`` (needed when ``external`` is in ``controller_set``)."""
         seen = state  # what the drivers follow: on a multi-lane open road mergers too
-        if self.network.topology == "open" and self.network.num_lanes > 1 and self.lane_changes:
+        if (self.network.topology == "open" and self.network.num_lanes > 1 and self.lane_changes
+                and self.merge_courtesy):
             gap, v_lead = lane_change.yield_to_mergers(self.network, params, state)
             seen = state.replace(gap=gap, leader_speed=v_lead)
         accel = self.human_accel(params, seen, key)
