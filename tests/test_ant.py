@@ -71,6 +71,17 @@ def test_api_rollout_under_vmap(name):
     assert step._cache_size() == 1  # no recompilation across steps
 
 
+def test_a_nan_action_never_reaches_the_physics():
+    """A NaN action is read as 0 before the physics sees it (``envs.base.finite_action``; moved
+    here from test_validation to run on this file's compiled programs)."""
+    env, params, reset, step = compiled("ant-maze-v0")
+    _, state = reset(jax.random.key(0), params)
+    obs_nan, *_ = step(jax.random.key(1), state, jnp.full((BATCH, 8), jnp.nan), params)
+    obs_zero, *_ = step(jax.random.key(1), state, jnp.zeros((BATCH, 8)), params)
+    assert np.all(np.isfinite(obs_nan))
+    np.testing.assert_array_equal(obs_nan, obs_zero)
+
+
 def test_truncation_at_horizon():
     env, params, reset, step = compiled("ant-maze-v0")
     _, state = reset(jax.random.key(0), params)

@@ -282,17 +282,6 @@ def test_any_accepted_ring_simulates_finite_and_overlap_free(num_vehicles, lengt
     assert int(final.num_collisions) == 0 and np.all(np.asarray(final.gap) >= 0.0)
 
 
-def test_a_nan_ant_action_never_reaches_the_physics():
-    pytest.importorskip("mujoco.mjx")
-    env, params = make("ant-maze-v0")
-    _, state = env.reset(jax.random.PRNGKey(0), params)
-    step = jax.jit(env.step)
-    obs_nan, s_nan, *_ = step(jax.random.PRNGKey(1), state, jnp.full(8, jnp.nan), params)
-    obs_zero, s_zero, *_ = step(jax.random.PRNGKey(1), state, jnp.zeros(8), params)
-    assert np.all(np.isfinite(obs_nan))
-    np.testing.assert_array_equal(obs_nan, obs_zero)
-
-
 def test_every_shipped_i24_drive_loads():
     from trafjax import data
 
