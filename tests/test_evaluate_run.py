@@ -1,6 +1,7 @@
 """``python -m trafjax.evaluate --run DIR``: every traffic run folder, flat or hierarchical, one
 JSON object per training seed against the same episodes with the AVs driving as humans."""
 
+import functools
 import json
 
 import numpy as np
@@ -9,18 +10,26 @@ from experiment_files import TINY_CHER, TINY_PPO_RING
 
 from trafjax import evaluate, train
 
-PPO_RING = TINY_PPO_RING.format(total_steps=640)
+RUNS = {"ppo_ring": TINY_PPO_RING.format(total_steps=640),
+        "cher_ring": TINY_CHER.format(env="ring-hrl-v0", seeds=2, env_options="")}
 
-CHER_RING = TINY_CHER.format(env="ring-hrl-v0", seeds=2, env_options="")
 
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """name -> the run folder of ``RUNS[name]``, trained once for the module (``evaluate --run``
+    only reads a run folder)."""
+    folder = tmp_path_factory.mktemp("runs")
 
-def trained(tmp_path, text: str, name: str):
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text)
-    out = tmp_path / name
-    assert train.main(["--exp", str(path), "--out", str(out), "--no-progress",
-                       "--compile-cache", "off"]) == 0
-    return out
+    @functools.cache
+    def run_folder(name: str):
+        path = folder / f"{name}.toml"
+        path.write_text(RUNS[name])
+        out = folder / name
+        assert train.main(["--exp", str(path), "--out", str(out), "--no-progress",
+                           "--compile-cache", "off"]) == 0
+        return out
+
+    return run_folder
 
 
 def per_seed(capsys, argv):
@@ -29,9 +38,9 @@ def per_seed(capsys, argv):
     return json.loads(capsys.readouterr().out)
 
 
-@pytest.mark.parametrize("text, name", [(PPO_RING, "ppo_ring"), (CHER_RING, "cher_ring")])
-def test_one_object_per_seed_against_the_same_human_episodes(tmp_path, capsys, text, name):
-    run = trained(tmp_path, text, name)
+@pytest.mark.parametrize("name", RUNS)
+def test_one_object_per_seed_against_the_same_human_episodes(trained, capsys, name):
+    run = trained(name)
     rows = per_seed(capsys, ["--run", str(run), "--json", "--seeds", "2"])
     assert [r["seed"] for r in rows] == [0, 1]
     for r in rows:
@@ -49,11 +58,11 @@ def test_one_object_per_seed_against_the_same_human_episodes(tmp_path, capsys, t
         assert r["lengths"][1]["human_mean_speed"] > r["lengths"][0]["human_mean_speed"]
 
 
-def test_lengths_are_refused_off_the_ring_and_bad_runs_are_one_line(tmp_path, capsys):
+def test_lengths_are_refused_off_the_ring_and_bad_runs_are_one_line(trained, tmp_path, capsys):
     with pytest.raises(SystemExit) as err:
         evaluate.main(["--run", str(tmp_path / "nothing"), "--json"])
     assert err.value.code == 2 and "not a run folder" in capsys.readouterr().err
-    run = trained(tmp_path, PPO_RING, "ppo_ring")
+    run = trained("ppo_ring")
     with pytest.raises(SystemExit):
         evaluate.main(["--run", str(run), "--lengths", "50"])
     assert "22 vehicles" in capsys.readouterr().err
