@@ -24,10 +24,12 @@ CACHE: list[Path] = []  # the module's compilation cache folder, given to every 
 
 
 @pytest.fixture(scope="module", autouse=True)
-def compile_cache(tmp_path_factory):
+def compile_cache(jax_compilation_cache, tmp_path_factory):
     """One persistent compilation cache for this module's CLI runs (``--compile-cache``; the
-    same programs compile again in the plain train run, the 1-cell grid and the Ray tasks)."""
-    path = tmp_path_factory.mktemp("jax_cache")
+    same programs compile again in the plain train run, the 1-cell grid and the Ray tasks):
+    the folder this process compiles into (conftest), so that the Ray tasks load the programs
+    the local grid compiled; a fresh folder when that cache is off."""
+    path = jax_compilation_cache or tmp_path_factory.mktemp("jax_cache")
     old = (jax.config.jax_compilation_cache_dir,
            jax.config.jax_persistent_cache_min_compile_time_secs)
     CACHE[:] = [path]
