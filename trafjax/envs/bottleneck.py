@@ -30,6 +30,9 @@ from trafjax.envs.imitation import (
     ImitationEnv,
     ObservationParams,
     check_literals,
+    crossings,
+    front_rows,
+    refreshed,
 )
 from trafjax.sim.bottleneck import (
     HEADWAY,
@@ -136,11 +139,7 @@ class BottleneckImitationEnv(ImitationEnv):
 
     def rows(self, state, params):
         s = state.traffic
-        mask = self.controlled_slots(s, params)
-        # slots are in road order up to a rotation: order candidates by position, front first
-        key = jnp.where(mask, -s.position, jnp.inf)
-        slots = jnp.argsort(key)[: self.max_av]
-        return slots, mask[slots]
+        return front_rows(self.controlled_slots(s, params), s.position, self.max_av)
 
     def measure_segments(self, state, params):
         s = state.traffic
@@ -152,9 +151,8 @@ class BottleneckImitationEnv(ImitationEnv):
         return jnp.asarray(0.5 * (edges[1:] + edges[:-1])), state.segment_speed
 
     def refresh_segments(self, state, params):
-        every = jnp.maximum(jnp.round(params.segment_refresh / params.bottleneck.sim.dt), 1)
-        due = state.t % every.astype(jnp.int32) == 0
-        return jnp.where(due, self.measure_segments(state, params), state.segment_speed)
+        return refreshed(self.measure_segments(state, params), state.segment_speed, state.t,
+                         params.segment_refresh, params.bottleneck.sim.dt)
 
     def advance(self, key, state, av_accel, controlled, params):
         bottleneck = params.bottleneck.replace(T=state.drawn)
@@ -166,7 +164,4 @@ class BottleneckImitationEnv(ImitationEnv):
 
     def extra_info(self, before, after, params) -> dict:
         """``crossings`` (len(count_at),): vehicles whose front passed each count position."""
-        x = jnp.asarray(self.count_at, jnp.float32)[:, None]
-        crossed = (before.active & after.active)[None] & (before.position[None] < x) & (
-            after.position[None] >= x)
-        return {"crossings": jnp.sum(crossed, axis=1, dtype=jnp.int32)}
+        return {"crossings": crossings(before, after, self.count_at)}

@@ -1,5 +1,5 @@
-"""The shared base of the Ch. 6 imitation envs (``platoon-imitation-v0``,
-``bottleneck-imitation-v0``): local observations, the speed-change action and the expert.
+"""The shared base of the imitation envs (``platoon-imitation-v0``, ``bottleneck-imitation-v0``,
+``i210-imitation-v0``): local observations, the action, the expert and the segment speeds.
 
 Conventions (a shared per-AV policy, as in the thesis: the learner treats AV rows as a batch):
 
@@ -10,12 +10,15 @@ Conventions (a shared per-AV policy, as in the thesis: the learner treats AV row
 - action ``(max_av, 1)``: the change of desired speed dv (m/s), clipped to +-5 (Ch. 6). The AV
   targets max(0, min(v + dv, v_fs)) (the safety filter, eq. 6.10, binds the expert and the
   learner alike), accelerates clip((target - v)/dt, -3, 1.5) smoothed 0.5/0.5 with its previous
-  acceleration (the public code), then the simulator's failsafe.
+  acceleration (the public code), then the simulator's failsafe. ``AccelerationImitationEnv``
+  (Ch. 5): the acceleration itself (m/s^2) in [sim.av_accel_min, sim.av_accel_max], then the
+  failsafe; its expert's label is clip((v_cmd - v)/dt) of the expert's commanded speed.
 - ``agent_mask(state)`` / ``info["av_mask"]`` ``(max_av,)`` bool: which rows are AVs under
   control now; a learner must weight the other rows 0.
 - ``expert_action(state, params)`` ``(max_av, 1)``: the global-sensing expert's dv (eq. 6.5),
   reading segment speeds over the 3000 m ahead (``expert="global"``), or FollowerStopper with gap
-  recovery whose U is that same downstream mean speed (``expert="follower_stopper"``).
+  recovery whose U is that same downstream mean speed (``expert="follower_stopper"``), as the
+  env's action.
 - ``controller``: ``"policy"`` (the action drives the AVs), ``"expert"`` (the expert does; the
   action is ignored) or ``"human"`` (the AVs drive as humans: the baseline on the same episode).
 - reward per step: miles - gallons x ``reward_mpg`` of all vehicles in the evaluated zone (RAV4
@@ -68,7 +71,7 @@ class ImitationState:
     command: jnp.ndarray  # (N,) m/s^2, the last acceleration the AV controller asked for
     segment_speed: jnp.ndarray  # (S,) m/s, the segment speeds the expert reads now
     t: jnp.ndarray  # () int, control steps so far
-    drawn: jnp.ndarray  # () a scenario constant drawn at reset (the bottleneck's T, s; else 0)
+    drawn: jnp.ndarray  # scenario constants drawn at reset (the bottleneck's T, s; else 0)
 
 
 def local_frame(traffic: TrafficState) -> jnp.ndarray:
@@ -77,13 +80,35 @@ def local_frame(traffic: TrafficState) -> jnp.ndarray:
     return jnp.stack([traffic.speed, traffic.leader_speed, gap], axis=-1)
 
 
+def front_rows(mask, position, max_av: int):
+    """(slots (max_av,), valid (max_av,)): the slots in ``mask`` (N,) ordered by ``position``,
+    front first, at most ``max_av`` (rows beyond the masked slots are invalid)."""
+    slots = jnp.argsort(jnp.where(mask, -position, jnp.inf))[:max_av]
+    return slots, mask[slots]
+
+
+def refreshed(fresh, old, t, every_s, dt):
+    """Segment speeds refreshed every ``every_s`` seconds: ``fresh`` on the control steps t = 0,
+    k, 2k, ... (k = every_s / dt steps, at least 1), else ``old``."""
+    every = jnp.maximum(jnp.round(every_s / dt), 1).astype(jnp.int32)
+    return jnp.where(t % every == 0, fresh, old)
+
+
+def crossings(before: TrafficState, after: TrafficState, positions) -> jnp.ndarray:
+    """(K,) int32: vehicles whose front passed each of ``positions`` (K,) m in a step."""
+    x = jnp.asarray(positions, jnp.float32)[:, None]
+    crossed = (before.active & after.active)[None] & (before.position[None] < x) & (
+        after.position[None] >= x)
+    return jnp.sum(crossed, axis=1, dtype=jnp.int32)
+
+
 def lag_steps(seconds, dt):
     """Whole steps in ``seconds`` (traced), within the kept history."""
     return jnp.clip(jnp.round(seconds / dt).astype(jnp.int32), 1, HISTORY_STEPS - 1)
 
 
 class ImitationEnv(Env):
-    """Base of the Ch. 6 envs. Subclasses (frozen dataclasses) give ``controller``,
+    """Base of the imitation envs. Subclasses (frozen dataclasses) give ``controller``,
     ``expert``, ``temporal``, ``max_av``, ``horizon`` and: ``rows(state, params)`` -> (slots
     (max_av,), valid (max_av,)), ``segment_profile(state, params)`` -> (positions, speeds),
     ``advance(key, state, av_accel, controlled, params)`` -> traffic, ``zone(traffic, params)`` (the
@@ -101,9 +126,14 @@ class ImitationEnv(Env):
     def observation_space(self, params) -> Box:
         return Box(np.float32(0.0), np.float32(np.inf), (self.max_av, self.obs_dim))
 
+    def action_bounds(self, params) -> tuple:
+        """(low, high) of every action entry: +-max_speed_change (m/s)."""
+        bound = self.obs_params(params).expert.max_speed_change
+        return -bound, bound
+
     def action_space(self, params) -> Box:
-        bound = np.float32(self.obs_params(params).expert.max_speed_change)
-        return Box(-bound, bound, (self.max_av, 1))
+        low, high = (np.float32(b) for b in self.action_bounds(params))
+        return Box(low, high, (self.max_av, 1))
 
     def agent_mask(self, state: ImitationState, params) -> jnp.ndarray:
         """(max_av,) bool: the rows that are AVs under control now."""
@@ -141,8 +171,8 @@ class ImitationEnv(Env):
         return jnp.where(elapsed > 0, (state.traffic.leader_speed - then)
                          / jnp.maximum(elapsed, dt), 0.0)
 
-    def expert_action(self, state: ImitationState, params) -> jnp.ndarray:
-        """(max_av, 1) the expert's speed change (m/s) for every row (0 on absent rows)."""
+    def expert_speed(self, state: ImitationState, params):
+        """(v_cmd (max_av,) m/s, the expert's commanded speed of every row; slots; valid)."""
         op, s = self.obs_params(params), state.traffic
         slots, valid = self.rows(state, params)
         positions, speeds = self.segment_profile(state, params)
@@ -155,21 +185,31 @@ class ImitationEnv(Env):
         else:
             v_cmd = experts.downstream_follower_stopper_speed(op.follower_stopper, v, v_lead,
                                                               gap, v_avg)
-        dv = experts.speed_change(op.expert, v_cmd, v)
+        return v_cmd, slots, valid
+
+    def expert_action(self, state: ImitationState, params) -> jnp.ndarray:
+        """(max_av, 1) the expert's speed change (m/s) for every row (0 on absent rows)."""
+        v_cmd, slots, valid = self.expert_speed(state, params)
+        dv = experts.speed_change(self.obs_params(params).expert, v_cmd,
+                                  state.traffic.speed[slots])
         return jnp.where(valid, dv, 0.0)[:, None]
+
+    def rows_accel(self, params, state: ImitationState, action, slots) -> jnp.ndarray:
+        """(max_av,) m/s^2 the rows' AVs apply for ``action`` (max_av,) (finite, in bounds)."""
+        op, s, dt = self.obs_params(params), state.traffic, self.sim_params(params).dt
+        a_lead = self.leader_accel(params, state)[slots]
+        return experts.speed_change_accel(op.expert, action, s.speed[slots], s.leader_speed[slots],
+                                          s.gap[slots], a_lead, state.command[slots], dt)
 
     def av_command(self, params, state: ImitationState, action):
         """-> (accel (N,) m/s^2 for the controlled slots, controlled (N,) bool, bad entries)."""
-        op, s, dt = self.obs_params(params), state.traffic, self.sim_params(params).dt
-        n = s.num_slots
-        bound = op.expert.max_speed_change
-        dv, bad = finite_action(jnp.reshape(action, (self.max_av,)), -bound, bound)
+        n = state.traffic.num_slots
+        low, high = self.action_bounds(params)
+        action, bad = finite_action(jnp.reshape(action, (self.max_av,)), low, high)
         if self.controller == "expert":
-            dv = self.expert_action(state, params)[:, 0]
+            action = self.expert_action(state, params)[:, 0]
         slots, valid = self.rows(state, params)
-        a_lead = self.leader_accel(params, state)[slots]
-        accel = experts.speed_change_accel(op.expert, dv, s.speed[slots], s.leader_speed[slots],
-                                           s.gap[slots], a_lead, state.command[slots], dt)
+        accel = self.rows_accel(params, state, action, slots)
         target = jnp.where(valid & (self.controller != "human"), slots, n)  # n: dropped
         controlled = jnp.zeros(n, bool).at[target].set(True, mode="drop")
         return jnp.zeros(n).at[target].set(accel, mode="drop"), controlled, bad
@@ -210,6 +250,26 @@ class ImitationEnv(Env):
         """Entries a subclass adds to ``info`` from the traffic before and after a step."""
         return {}
 
+
+class AccelerationImitationEnv(ImitationEnv):
+    """An imitation env whose action is the AVs' acceleration (thesis Ch. 5): (max_av, 1) m/s^2
+    in [sim.av_accel_min, sim.av_accel_max] (the simulator's failsafe still applies); the
+    expert's label is the acceleration that reaches its commanded speed in one step, clipped to
+    the same bounds (``models.speed_to_accel``)."""
+
+    def action_bounds(self, params) -> tuple:
+        sim = self.sim_params(params)
+        return sim.av_accel_min, sim.av_accel_max
+
+    def expert_action(self, state: ImitationState, params) -> jnp.ndarray:
+        v_cmd, slots, valid = self.expert_speed(state, params)
+        low, high = self.action_bounds(params)
+        a = models.speed_to_accel(v_cmd, state.traffic.speed[slots], self.sim_params(params).dt,
+                                  low, high)
+        return jnp.where(valid, a, 0.0)[:, None]
+
+    def rows_accel(self, params, state: ImitationState, action, slots) -> jnp.ndarray:
+        return action
 
 
 def check_literals(env) -> None:

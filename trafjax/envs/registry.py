@@ -8,6 +8,7 @@ from collections.abc import Callable
 from trafjax.envs.base import Env
 from trafjax.envs.bottleneck import BottleneckImitationEnv
 from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
+from trafjax.envs.i210 import I210ImitationEnv
 from trafjax.envs.platoon import PlatoonImitationEnv
 from trafjax.envs.ring import RingEnv
 from trafjax.validation import ValidationError
@@ -35,6 +36,7 @@ REGISTRY: dict[str, Callable[..., Env]] = {
     "highway-hrl-v0": HighwayHRLEnv,
     "platoon-imitation-v0": PlatoonImitationEnv,
     "bottleneck-imitation-v0": BottleneckImitationEnv,
+    "i210-imitation-v0": I210ImitationEnv,
     "ant-maze-v0": _ant("AntMazeEnv"),
     "ant-four-rooms-v0": _ant("AntFourRoomsEnv"),
     "ant-gather-v0": _ant("AntGatherEnv"),
