@@ -1,26 +1,40 @@
-"""Multi-lane simulator throughput: a 3-lane IDM + MOBIL ring of a few hundred vehicles.
+"""Multi-lane simulator throughput: the I-210 network and the bottleneck, beside SUMO and
+highway-env in the same run.
 
-    python benchmarks/multilane_throughput.py [--json] [--vehicles 300] [--steps 500] \
-        [--batches 1,8,64]
+    python benchmarks/multilane_throughput.py [--json] [--networks i210,bottleneck] \
+        [--batches 1,8,64] [--steps 100] [--sumo-steps 500] [--highway-env-vehicles 200]
 
-Rows, each ``Simulator.step`` vmapped over ``batch`` rings, ``steps`` steps in one ``lax.scan``
-(compile time reported separately):
-- ``multilane``: ``multilane_ring`` (3 lanes, length 15 m per vehicle per lane as in the default
-  scenario's 1000 m for 22 per lane, every fourth driver slower), lane changes on;
-- ``multilane no lc``: the same with ``lane_changes=False`` (the sorted own-lane leader search
-  alone), which shows what the lane-change step costs;
-- ``single lane``: a single-lane ring of the same number of vehicles (leaders by a shift), the
-  fast path the multi-lane one is measured against.
+Rows (vehicle-steps per second of wall time and of process CPU time; the CPU time is the
+steadier figure on a shared machine, and for XLA it counts every thread):
 
-With ``--json`` it prints {"rows": [...], "best_vehicle_steps_per_s"}. The I-210 network, the
-bottleneck and the SUMO / highway-env rows are still to come.
+- ``trafjax``: ``Simulator.step`` of ``highways.i210()`` (5 lanes, 2.4 km, the last 100 m at
+  6 m/s, 2050 veh/h per lane, dt 0.4, IDM a 1.3 b 2.0 + MOBIL, noise 0.3, 1200 slots) and of
+  ``highways.bottleneck(1)`` (Flow's 4 -> 2 -> 1 lanes, 2500 veh/h, dt 0.5, 400 slots), vmapped
+  over ``batch`` roads, ``steps`` steps in one ``lax.scan``. Each road is first filled by one
+  warm-up at batch 1 (I-210: 1500 s, until the queue behind the slow section holds about 1000
+  vehicles; bottleneck: 300 s), copied over the batch; vehicle-steps count the vehicles present.
+- ``sumo``: the same road in SUMO through libsumo (``benchmarks/sumo_multilane.py``): its own
+  IDM with the same parameters + LC2013, the same inflow per lane, dt and warm-up, stepped by
+  ``simulationStep`` only.
+- ``highway-env``: highway-env's IDM + MOBIL vehicles (``highway-v0``, 5 lanes,
+  ``--highway-env-vehicles`` vehicles, its 15 Hz simulation step), timing ``road.act()`` +
+  ``road.step(dt)`` directly: ``env.step`` adds the observation and the rendering-free
+  bookkeeping of one controlled vehicle. Its collision check is pairwise (O(N^2)), so it runs at
+  a few hundred vehicles rather than a thousand. highway-env comes with the ``sumo`` extra.
+- ``ring`` (with ``--networks ring``): the earlier 3-lane MOBIL ring of 300 vehicles, lane
+  changes on and off, and a single-lane ring of the same size.
+
+With ``--json`` it prints {"rows", "best_vehicle_steps_per_s" (trafjax on the I-210 network,
+wall), "sumo_vehicle_steps_per_s", "ratio_vs_sumo", and the same three from CPU time}.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -28,67 +42,167 @@ import jax.numpy as jnp
 from trafjax.sim import scenarios
 
 
-def build(kind: str, num_vehicles: int, num_lanes: int):
-    """(scenario, params) of one row's ring."""
-    per_lane_length = 1000.0 / 22  # m per vehicle in each lane, as the default multilane ring
-    if kind == "single lane":
-        return scenarios.ring(num_vehicles, 0, num_vehicles * per_lane_length,
-                              av_controller="human")
-    scenario, params = scenarios.multilane_ring(
-        num_vehicles, num_lanes, num_vehicles / num_lanes * per_lane_length)
-    if kind == "multilane no lc":
-        scenario = scenario.replace(sim=scenario.sim.replace(lane_changes=False))
-    return scenario, params
+def _load(name: str):
+    """Import the sibling script ``benchmarks/<name>.py`` (``benchmarks`` is not a package)."""
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
-def measure(kind: str, num_vehicles: int, num_lanes: int, batch: int, steps: int) -> dict:
-    """One row: compile time and vehicle-steps/s of ``batch`` rings x ``steps`` steps."""
-    scenario, params = build(kind, num_vehicles, num_lanes)
+def _networks():
+    """name -> (trafjax (scenario, params), SUMO edges (length m, lanes, speed m/s), inflow per
+    lane veh/h, entry speed m/s, SUMO IDM parameters, warm-up s), the two roads alike."""
+    from trafjax.sim import highways
+
+    i210 = highways.i210()
+    bottleneck = highways.bottleneck(1)
+    flow_idm = {"v0": 30.0, "T": 1.0, "a": 1.0, "b": 1.5, "delta": 4.0, "s0": 2.0}
+    return {
+        "i210": (i210, [(2300.0, 5, 29.06), (100.0, 5, 6.0)], 2050.0, 25.5,
+                 dict(flow_idm, a=1.3, b=2.0), 1500.0),
+        "bottleneck": (bottleneck, [(length, lanes, 23.0)
+                                    for length, lanes in highways.BOTTLENECK_EDGES],
+                       2500.0 / 4, 10.0, flow_idm, 300.0),
+    }
+
+
+def _timed(fn, *args):
+    """(result, wall s, CPU s) of ``fn(*args)`` blocked until ready."""
+    cpu, wall = time.process_time(), time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - wall, time.process_time() - cpu
+
+
+def trafjax_rows(name: str, scenario, params, warmup_s: float, batches, steps: int) -> list:
+    """Rows of ``scenario`` vmapped over each batch size (the filled road copied over it)."""
     sim = scenario.sim
+    warm = round(warmup_s / float(params.dt))
 
     @jax.jit
-    def run(key):
-        state = jax.vmap(lambda _: scenario.init(params))(jnp.arange(batch))
-
+    def fill(key):
         def body(s, k):
-            keys = jax.random.split(k, batch)
-            return jax.vmap(lambda si, ki: sim.step(params, si, ki))(s, keys), None
+            return sim.step(params, s, k), None
 
-        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
-        return jnp.mean(state.speed), jnp.sum(state.num_collisions)
+        return jax.lax.scan(body, scenario.init(params), jax.random.split(key, warm))[0]
 
-    t0 = time.perf_counter()
-    jax.block_until_ready(run(jax.random.PRNGKey(0)))
-    t1 = time.perf_counter()
-    _, collisions = jax.block_until_ready(run(jax.random.PRNGKey(1)))
-    run_s = time.perf_counter() - t1
-    return {"engine": kind, "vehicles": num_vehicles, "lanes": 1 if kind == "single lane"
-            else num_lanes, "batch": batch, "steps": steps, "compile_s": t1 - t0 - run_s,
-            "vehicle_steps_per_s": batch * steps * num_vehicles / run_s,
-            "collisions": int(collisions)}
+    filled = fill(jax.random.PRNGKey(0))
+    rows = []
+    for batch in batches:
+        @jax.jit
+        def run(state, key, batch=batch):
+            def body(s, k):
+                s = jax.vmap(lambda si, ki: sim.step(params, si, ki))(s, jax.random.split(k, batch))
+                return s, jnp.sum(s.active)
+
+            state, present = jax.lax.scan(body, state, jax.random.split(key, steps))
+            return jnp.sum(present), jnp.sum(state.num_collisions)
+
+        state = jax.tree.map(lambda x, b=batch: jnp.broadcast_to(x, (b, *x.shape)), filled)
+        _, compile_s, _ = _timed(run, state, jax.random.PRNGKey(1))
+        (present, collisions), wall, cpu = _timed(run, state, jax.random.PRNGKey(2))
+        rows.append({"engine": "trafjax", "network": name, "batch": batch, "steps": steps,
+                     "vehicles": float(present) / (batch * steps), "compile_s": compile_s - wall,
+                     "vehicle_steps_per_s": float(present) / wall,
+                     "cpu_vehicle_steps_per_s": float(present) / cpu,
+                     "collisions": int(collisions)})
+    return rows
+
+
+def sumo_row(name: str, edges, inflow: float, speed: float, idm: dict, dt: float,
+             warmup_s: float, steps: int) -> dict:
+    """SUMO's row on the same road (``sumo_multilane.sumo_open_road_throughput``)."""
+    r = _load("sumo_multilane").sumo_open_road_throughput(edges, inflow, speed, idm, dt,
+                                                          round(warmup_s / dt), steps)
+    return {"engine": "sumo", "network": name, "batch": 1, "steps": steps, **r}
+
+
+def highway_env_row(num_vehicles: int, steps: int) -> dict:
+    """highway-env's IDM + MOBIL road on 5 lanes, ``road.act`` + ``road.step`` timed."""
+    import gymnasium
+    import highway_env  # noqa: F401  (registers highway-v0)
+
+    env = gymnasium.make("highway-v0", config={"lanes_count": 5, "vehicles_count": num_vehicles,
+                                               "duration": 1e6})
+    env.reset(seed=0)
+    road, freq = env.unwrapped.road, env.unwrapped.config["simulation_frequency"]
+    present = 0
+    cpu, wall = time.process_time(), time.perf_counter()
+    for _ in range(steps):
+        road.act()
+        road.step(1.0 / freq)
+        present += len(road.vehicles)
+    cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+    return {"engine": "highway-env", "network": "highway-v0 5 lanes", "batch": 1,
+            "steps": steps, "vehicles": present / steps, "vehicle_steps_per_s": present / wall,
+            "cpu_vehicle_steps_per_s": present / cpu}
+
+
+def ring_rows(batches, steps: int, num_vehicles: int = 300, num_lanes: int = 3) -> list:
+    """The 3-lane MOBIL ring (lane changes on and off) and a single-lane ring of its size."""
+    per_lane_length = 1000.0 / 22  # m per vehicle in each lane, as the default multilane ring
+    rows = []
+    for kind in ("multilane", "multilane no lc", "single lane"):
+        if kind == "single lane":
+            scenario, params = scenarios.ring(num_vehicles, 0, num_vehicles * per_lane_length,
+                                              av_controller="human")
+        else:
+            scenario, params = scenarios.multilane_ring(
+                num_vehicles, num_lanes, num_vehicles / num_lanes * per_lane_length)
+            scenario = scenario.replace(sim=scenario.sim.replace(
+                lane_changes=kind == "multilane"))
+        for row in trafjax_rows(f"ring {kind}", scenario, params, 0.0, batches, steps):
+            rows.append(row)
+    return rows
+
+
+def summary(rows) -> dict:
+    """Best trafjax rate on the I-210 network, SUMO's, and their ratio (wall and CPU)."""
+    out = {}
+    for prefix in ("", "cpu_"):
+        key = f"{prefix}vehicle_steps_per_s"
+        ours = [r[key] for r in rows if r["engine"] == "trafjax" and r["network"] == "i210"]
+        sumo = [r[key] for r in rows if r["engine"] == "sumo" and r["network"] == "i210"]
+        best = max(ours) if ours else None
+        out[f"best_{key}"] = best
+        out[f"sumo_{key}"] = sumo[0] if sumo else None
+        out[f"{prefix}ratio_vs_sumo"] = best / sumo[0] if best and sumo else None
+    return out
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--vehicles", type=int, default=300)
-    p.add_argument("--lanes", type=int, default=3)
-    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--networks", default="i210,bottleneck", help="i210, bottleneck, ring")
     p.add_argument("--batches", default="1,8,64")
+    p.add_argument("--steps", type=int, default=100, help="timed trafjax steps")
+    p.add_argument("--sumo-steps", type=int, default=500, help="timed SUMO steps")
+    p.add_argument("--highway-env-vehicles", type=int, default=200, help="0: no such row")
+    p.add_argument("--highway-env-steps", type=int, default=100)
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    rows = [measure(kind, args.vehicles, args.lanes, int(b), args.steps)
-            for b in args.batches.split(",")
-            for kind in ("multilane", "multilane no lc", "single lane")]
-    best = max(r["vehicle_steps_per_s"] for r in rows if r["engine"] == "multilane")
+    batches = [int(b) for b in args.batches.split(",")]
+    names = args.networks.split(",")
+    rows = ring_rows(batches, args.steps) if "ring" in names else []
+    roads = _networks() if set(names) - {"ring"} else {}
+    for name in (n for n in names if n != "ring"):
+        (scenario, params), edges, inflow, speed, idm, warmup_s = roads[name]
+        rows += trafjax_rows(name, scenario, params, warmup_s, batches, args.steps)
+        if importlib.util.find_spec("libsumo") is not None:
+            rows.append(sumo_row(name, edges, inflow, speed, idm, float(params.dt), warmup_s,
+                                 args.sumo_steps))
+    if args.highway_env_vehicles and importlib.util.find_spec("highway_env") is not None:
+        rows.append(highway_env_row(args.highway_env_vehicles, args.highway_env_steps))
+    result = {"rows": rows, **summary(rows)}
     if args.json:
-        print(json.dumps({"rows": rows, "best_vehicle_steps_per_s": best}))
+        print(json.dumps(result))
         return
-    print(f"{'engine':>16} {'veh':>5} {'lanes':>5} {'batch':>5} {'compile s':>9} "
-          f"{'veh-steps/s':>12} {'collisions':>10}")
+    print(f"{'engine':>12} {'network':>22} {'batch':>5} {'vehicles':>8} {'veh-steps/s':>12} "
+          f"{'CPU veh-steps/s':>15}")
     for r in rows:
-        print(f"{r['engine']:>16} {r['vehicles']:>5} {r['lanes']:>5} {r['batch']:>5} "
-              f"{r['compile_s']:>9.1f} {r['vehicle_steps_per_s']:>12.3g} {r['collisions']:>10}")
+        print(f"{r['engine']:>12} {r['network']:>22} {r['batch']:>5} {r['vehicles']:>8.0f} "
+              f"{r['vehicle_steps_per_s']:>12.3g} {r['cpu_vehicle_steps_per_s']:>15.3g}")
+    print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ import argparse
 import importlib.util
 import json
 import tempfile
+import time
 from pathlib import Path
 
 import jax
@@ -179,6 +180,61 @@ def cross_check(densities, vehicles_per_lane: int, num_lanes: int, warmup_s: flo
                  dict(engine="sumo LC2013", **sumo_lc2013_ring(*ring)),
                  dict(engine="sumo LC2013 keepRight 0", **sumo_lc2013_ring(*ring, keep_right=0.0))]
     return rows
+
+
+def build_open_road(workdir: Path, edges, inflow_per_lane: float, depart_speed: float,
+                    vtype: str) -> tuple[Path, Path]:
+    """A straight SUMO road of ``edges`` ((length m, lanes, speed limit m/s) in driving order;
+    netconvert joins lanes where their number drops), one vehicle type ``vtype`` and a flow of
+    ``inflow_per_lane`` veh/h into each lane of the first edge at ``depart_speed`` m/s; returns
+    the paths of the net and the routes."""
+    xs = np.concatenate([[0.0], np.cumsum([e[0] for e in edges])])
+    nodes = [f'    <node id="n{i}" x="{x:.2f}" y="0" type="priority"/>' for i, x in enumerate(xs)]
+    (workdir / "road.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
+    lines = [f'    <edge id="e{i}" from="n{i}" to="n{i + 1}" numLanes="{lanes}" speed="{speed}"'
+             f' length="{length}"/>' for i, (length, lanes, speed) in enumerate(edges)]
+    (workdir / "road.edg.xml").write_text("<edges>\n" + "\n".join(lines) + "\n</edges>\n")
+    route = " ".join(f"e{i}" for i in range(len(edges)))
+    flows = [f'    <flow id="lane{k}" type="{VTYPE_ID}" route="road" begin="0" end="1e6"'
+             f' vehsPerHour="{inflow_per_lane}" departLane="{k}" departPos="base"'
+             f' departSpeed="{depart_speed}"/>' for k in range(edges[0][1])]
+    routes = workdir / "road.rou.xml"
+    routes.write_text("<routes>\n" + "\n".join([vtype, f'    <route id="road" edges="{route}"/>',
+                                                 *flows]) + "\n</routes>\n")
+    return sumo_ring.netconvert(workdir, "road"), routes
+
+
+VTYPE_ID = "human"
+
+
+def sumo_open_road_throughput(edges, inflow_per_lane: float, depart_speed: float, idm: dict,
+                              dt: float, warmup_steps: int, steps: int) -> dict:
+    """SUMO's own IDM (``idm``: keys as ``sumo_ring.IDM_PARAMS``) + LC2013 on the open road of
+    ``build_open_road``, stepped by ``simulationStep`` only (its fastest way): ``warmup_steps``
+    untimed steps that fill the road, then ``steps`` timed ones. Returns the vehicles present
+    (mean over the timed steps), env steps and vehicle-steps per second of wall and of process
+    CPU time (SUMO runs on one thread), and the vehicles that left during the timed steps."""
+    import libsumo
+
+    vtype = sumo_ring.idm_vtype(VTYPE_ID, idm, extra=' laneChangeModel="LC2013"')
+    with tempfile.TemporaryDirectory() as tmp:
+        net, routes = build_open_road(Path(tmp), edges, inflow_per_lane, depart_speed, vtype)
+        sumo_ring._start_sumo(net, routes, dt, "--step-method.ballistic", "true")
+        try:
+            for _ in range(warmup_steps):
+                libsumo.simulationStep()
+            present, arrived = 0, 0
+            cpu, wall = time.process_time(), time.perf_counter()
+            for _ in range(steps):
+                libsumo.simulationStep()
+                present += libsumo.vehicle.getIDCount()
+                arrived += libsumo.simulation.getArrivedNumber()
+            cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+        finally:
+            libsumo.close()
+    return {"vehicles": present / steps, "env_steps_per_s": steps / wall,
+            "vehicle_steps_per_s": present / wall, "cpu_vehicle_steps_per_s": present / cpu,
+            "arrived": arrived}
 
 
 def main(argv=None) -> None:
