@@ -6,8 +6,9 @@
         --animate runs/multilane.gif --animate-window 0 500
 
 Writes ``trajectory.npz`` (``time`` (T,), ``position``, ``speed``, ``accel``, ``lane``, ``active``,
-``kind`` (T, N)), ``timespace.png``, ``speed.png``, on multi-lane roads ``timespace_lanes.png``
-(one time-space panel per lane) and ``metrics.json`` into ``--out``, and prints the metrics
+``kind`` (T, N), ``waiting`` (T,): vehicles waiting to enter a multi-lane open road),
+``timespace.png``, ``speed.png``, on multi-lane roads ``timespace_lanes.png`` (one time-space
+panel per lane) and ``metrics.json`` into ``--out``, and prints the metrics
 (``--json`` for machine-readable output). Bad arguments (a NaN or negative length,
 more vehicles than fit, ``--dt 0``, a malformed trajectory, ``--out`` at a file or at earlier
 outputs without ``--overwrite``) are refused with one line and exit status 2 before anything runs;
@@ -195,7 +196,7 @@ def write_outputs(out: Path, frames, layout: plot.RoadLayout, scenario_name: str
     the trajectory arrays."""
     out.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(getattr(frames, k)) for k in
-              ("time", "position", "speed", "accel", "lane", "active", "kind")}
+              ("time", "position", "speed", "accel", "lane", "active", "kind", "waiting")}
     with atomic_path(out / "trajectory.npz") as tmp:
         np.savez_compressed(tmp, **arrays)
     ring_length = layout.length if layout.ring else None
