@@ -8,8 +8,8 @@ after ``--warmup`` s: the mean speed (m/s), the throughput at ``--at`` m (veh/h)
 per vehicle-hour (a slot freed and refilled between two frames is not a change), the vehicles on
 the road, and a stop-and-go measure: how many times the mean speed of the 100 m cell starting at
 ``--wave-at`` m (default: 40% of the road) fell below 5 m/s after having been above 10 m/s
-(stop-and-go cycles; 0 means no wave passed). The waiting count comes from ``metrics.json``
-(at the end of the run and its mean over the whole run).
+(stop-and-go cycles; 0 means no wave passed). The waiting count: its mean after warm-up (from
+``trajectory.npz``, where the run saved it), at the end and over the whole run (``metrics.json``).
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ def report(folder: Path, at: float, warmup: float, wave_at: float | None) -> dic
     metrics = json.loads((folder / "metrics.json").read_text())
     t, x, v, lane, act = (data[k] for k in ("time", "position", "speed", "lane", "active"))
     keep = t >= t[0] + warmup
+    waiting = data["waiting"][keep] if "waiting" in data else None  # older runs lack it
     t, x, v, lane, act = t[keep], x[keep], v[keep], lane[keep], act[keep]
     dt = float(t[1] - t[0])
     hours = act.sum() * dt / 3600.0
@@ -65,6 +66,7 @@ def report(folder: Path, at: float, warmup: float, wave_at: float | None) -> dic
         "vehicles_mean": float(act.sum(1).mean()), "vehicles_max": int(act.sum(1).max()),
         "stop_and_go_cycles": stop_and_go_cycles(t, v, x, act, x0), "wave_cell_m": x0,
         "waiting_final": metrics.get("waiting_to_enter_final"),
+        "waiting_mean_after_warmup": None if waiting is None else float(waiting.mean()),
         "waiting_mean_whole_run": metrics.get("waiting_to_enter_mean"),
         "slots_full_steps": metrics.get("slots_full_steps"),
         "collisions": metrics.get("collisions"),
