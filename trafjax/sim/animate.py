@@ -9,7 +9,7 @@ bottom; a ring is drawn unrolled (positions modulo its length). Each lane is a g
 stretch where it exists (``RoadLayout``: an on-ramp lane that ends where it has merged, a dropped
 lane), with a red bar where a lane ends before the road does; each vehicle is a rectangle of its
 length coloured by speed (the colours of the time-space diagrams), AVs outlined in blue, and the
-clock is in the corner. Frames are subsampled to one per ``frame_every`` s of simulated time, at
+clock is above the road. Frames are subsampled to one per ``frame_every`` s of simulated time, at
 most ``MAX_FRAMES``. Nothing here simulates: every function reads NumPy arrays.
 """
 
@@ -28,7 +28,7 @@ from trafjax.sim.plot import SPEED_CMAP, RoadLayout
 from trafjax.sim.state import AV
 from trafjax.validation import ValidationError
 
-MAX_FRAMES = 300
+MAX_FRAMES = 200  # a 5-lane road at 200 frames is about 2 MB
 MAX_FPS = 50
 CAR_HALF_WIDTH = 0.3  # lanes: a vehicle is drawn 0.6 lane widths wide
 DPI = 80
@@ -73,8 +73,9 @@ def check_fps(fps: int) -> None:
 
 
 def draw_road(ax, layout: RoadLayout, window: tuple[float, float]) -> None:
-    """Lane bands (lane k spans y in [k - 0.5, k + 0.5]) clipped to ``window`` (m), dashed
-    markings between neighbouring lanes where both exist, a red bar at each early lane end."""
+    """Lane bands (lane k spans y in [k - 0.5, k + 0.5]) clipped to ``window`` (m), markings
+    between neighbouring lanes where both exist (solid where changes between them are not yet
+    allowed, ``RoadLayout.change_from``, dashed after), a red bar at each early lane end."""
     x0, x1 = window
     spans = [layout.span(k) for k in range(layout.num_lanes)]
     for k, (start, end) in enumerate(spans):
@@ -83,11 +84,15 @@ def draw_road(ax, layout: RoadLayout, window: tuple[float, float]) -> None:
             ax.add_patch(plt.Rectangle((lo, k - 0.5), hi - lo, 1.0, color="0.45", zorder=0))
         if not layout.ring and x0 <= end < min(layout.length, x1):
             ax.plot([end, end], [k - 0.45, k + 0.45], color="tab:red", lw=3, zorder=1)
+    opens = np.zeros(layout.num_lanes) if layout.change_from is None else layout.change_from
     for k in range(layout.num_lanes - 1):
         lo = max(spans[k][0], spans[k + 1][0], x0)
         hi = min(spans[k][1], spans[k + 1][1], x1)
-        if hi > lo:
-            ax.plot([lo, hi], [k + 0.5, k + 0.5], color="white", lw=0.8, ls=(0, (6, 6)),
+        barrier = min(max(opens[k], opens[k + 1], lo), hi)
+        if barrier > lo:
+            ax.plot([lo, barrier], [k + 0.5, k + 0.5], color="white", lw=1.5, zorder=1)
+        if hi > barrier:
+            ax.plot([barrier, hi], [k + 0.5, k + 0.5], color="white", lw=0.8, ls=(0, (6, 6)),
                     zorder=1)
 
 
@@ -121,9 +126,9 @@ def road_figure(layout: RoadLayout, window, vmax: float, title: str | None):
     ax.set_yticks(range(layout.num_lanes), [f"lane {k}" for k in range(layout.num_lanes)])
     ax.set_xlabel("position (m)" + (", ring unrolled" if layout.ring else ""))
     if title:
-        ax.set_title(title, fontsize=10)
-    clock = ax.text(0.005, 0.97, "", transform=ax.transAxes, va="top", fontsize=10,
-                    family="monospace", bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
+        ax.set_title(title, fontsize=10, loc="left")
+    clock = ax.text(1.0, 1.02, "", transform=ax.transAxes, ha="right", va="bottom",
+                    fontsize=10, family="monospace")
     return fig, ax, cars, clock
 
 

@@ -22,18 +22,23 @@ SPEED_CMAP = "RdYlGn"  # slow red, fast green: every speed-coloured figure
 class RoadLayout:
     """Where the lanes of a road are, for drawing: ``lane_start`` / ``lane_end`` (L,) m, lane 0
     the rightmost; ``length`` (m) the road's (or ring's) length; on a ``ring`` positions wrap
-    and every lane runs the whole way round."""
+    and every lane runs the whole way round; ``change_from`` (L,) m where each lane opens to
+    lane changes (None: everywhere), so an on-ramp beside the road is separated up to there."""
 
     lane_start: np.ndarray
     lane_end: np.ndarray
     length: float
     ring: bool = False
+    change_from: np.ndarray | None = None
 
     @classmethod
     def of(cls, road, ring: bool) -> RoadLayout:
         """The layout of a ``network.RoadParams`` (unbatched)."""
-        return cls(np.asarray(road.lane_start, float).reshape(-1),
-                   np.asarray(road.lane_end, float).reshape(-1), float(road.length), ring)
+        start = np.asarray(road.lane_start, float).reshape(-1)
+        change_from = np.broadcast_to(np.asarray(road.lane_change_from, float).reshape(-1),
+                                      start.shape)
+        return cls(start, np.asarray(road.lane_end, float).reshape(-1), float(road.length),
+                   ring, change_from)
 
     @property
     def num_lanes(self) -> int:
