@@ -40,9 +40,11 @@ def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
     (``merge_courtesy`` defaults to whether some lane ends before the exit).
     """
     fields = {} if lane_change_from is None else {"lane_change_from": lane_change_from}
+    lanes_held = max((s.lanes.stop for s in segments), default=0)
     num_lanes, road = road_from_segments(
-        segments, inflow_rate=_array(inflow_rate), inflow_speed=_array(inflow_speed),
-        inflow_av_fraction=av_fraction, **fields)
+        segments, inflow_rate=_per_lane(inflow_rate, lanes_held),
+        inflow_speed=_per_lane(inflow_speed, lanes_held), inflow_av_fraction=av_fraction,
+        **fields)
     if num_lanes < 2:
         raise fail("lanes", num_lanes, ">= 2 (a single-lane road is scenarios.open_road)")
     sim_options.setdefault("av_controller", "external" if av_fraction > 0 else "human")
@@ -54,9 +56,11 @@ def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
     return checked(Scenario(sim, num_initial=0), params)
 
 
-def _array(value):
-    """A per-lane value as float32 (a number stays a number, so validation names it)."""
-    return np.asarray(value, np.float32) if np.ndim(value) else value
+def _per_lane(value, num_lanes: int):
+    """A per-lane value as a float32 array (L,): a number for every lane, or one per lane (a
+    sequence of another length is refused by ``Scenario.check_params``)."""
+    return np.full(num_lanes, value, np.float32) if np.ndim(value) == 0 else np.asarray(
+        value, np.float32)
 
 
 def i210(num_lanes: int = 5, length: float = 2400.0, *, inflow_per_lane=2050.0,
