@@ -18,6 +18,7 @@ import jax
 import numpy as np
 import pytest
 from experiment_files import TINY_PPO_RING
+from flax import struct
 
 from trafjax import compile_cache as compile_cache_lib
 from trafjax import experiments, guards, runner, train
@@ -249,6 +250,44 @@ def test_truncated_missing_or_unsealed_checkpoints_are_refused(copy, harm):
     ckpt = Checkpointer(copy)
     try:
         assert ckpt.intact_steps() == [25]
+    finally:
+        ckpt.close()
+
+
+@struct.dataclass
+class SavedState:  # a state as an older version saved it
+    speed: jax.Array
+    pair: tuple
+
+
+@struct.dataclass
+class GrownState:  # the same state after gaining a field that is None here
+    speed: jax.Array
+    pair: tuple
+    entry: object = None
+
+
+def test_a_state_that_gained_a_none_field_restores_its_older_checkpoint(tmp_path):
+    old = SavedState(speed=np.arange(3.0, dtype=np.float32),
+                     pair=(np.int32(7), np.ones((2, 2), np.float32)))
+    ckpt = Checkpointer(tmp_path)
+    try:
+        ckpt.save(1, {"states": old, "chunk": 4})
+        template = {"states": GrownState(speed=np.zeros(3, np.float32),
+                                         pair=(np.int32(0), np.zeros((2, 2), np.float32))),
+                    "chunk": 0}
+        got = ckpt.restore(template)
+        assert isinstance(got["states"], GrownState) and got["states"].entry is None
+        np.testing.assert_array_equal(got["states"].speed, [0.0, 1.0, 2.0])
+        assert int(got["states"].pair[0]) == 7 and got["chunk"] == 4
+        np.testing.assert_array_equal(got["states"].pair[1], np.ones((2, 2)))
+        # a field the template needs and the step lacks, or a changed shape, is still refused
+        needs_more = dict(template, states=template["states"].replace(entry=np.zeros(2)))
+        with pytest.raises(CheckpointError, match="entry"):
+            ckpt.restore(needs_more)
+        reshaped = dict(template, states=template["states"].replace(speed=np.zeros(4)))
+        with pytest.raises(CheckpointError, match="shape"):
+            ckpt.restore(reshaped)
     finally:
         ckpt.close()
 

@@ -8,6 +8,12 @@ refuses a step with a changed, missing or truncated file, or without a manifest
 that can be fallen back to. Orbax's ``max_to_keep`` deletes a step folder with the manifest
 inside it.
 
+A state that gained a field after a run was saved (``TrafficState.entry``: None on every network
+but multi-lane open roads) no longer matches the saved tree's structure. ``restore`` then reads
+the template's arrays by their field names from the saved tree (``restore_by_name``): fields the
+template leaves at None need not be on disk; a field the template needs and the step lacks, or
+a shape or dtype kind that changed, is still refused.
+
 The rest of a run folder (what a fresh run may go into, ``metrics.csv``) is
 ``trafjax.runfolder``.
 """
@@ -104,6 +110,36 @@ def _placeholders(tree):
                         tree)
 
 
+def _child(node, key):
+    """The entry of a saved tree (orbax's nested dicts and lists) that a tree path key names."""
+    if isinstance(key, jax.tree_util.SequenceKey):
+        return node[key.idx]
+    if isinstance(key, jax.tree_util.GetAttrKey):
+        return node[key.name]
+    return node[key.key]  # DictKey, FlattenedIndexKey
+
+
+def restore_by_name(abstract, saved):
+    """``abstract``'s structure (shape-dtype leaves) filled from ``saved`` (a step restored
+    without a template) by each leaf's path of field names, keys and indices. Entries of ``saved``
+    that ``abstract`` lacks are ignored. ``KeyError`` / ``IndexError``: a leaf missing from the
+    step; ``ValueError``: a shape that changed."""
+
+    def fill(path, leaf):
+        node = saved
+        for key in path:
+            node = _child(node, key)
+        value = np.asarray(node)
+        if not isinstance(leaf, jax.ShapeDtypeStruct):  # a Python number (the chunk, wall_s)
+            return type(leaf)(value)
+        if value.shape != leaf.shape:
+            raise ValueError(f"{jax.tree_util.keystr(path)} has shape {value.shape} on disk, "
+                             f"{leaf.shape} in this state")
+        return value.astype(leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(fill, abstract)
+
+
 class Checkpointer:
     """Save and restore pytrees under ``<run dir>/checkpoints/<step>``; keeps the last ``keep``."""
 
@@ -154,8 +190,13 @@ class Checkpointer:
         try:
             restored = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
         except Exception as err:  # orbax's errors are many and multi-line: one line here
-            raise CheckpointError(f"checkpoint {step} in {self.path} cannot be restored into "
-                                  f"this run's state: {one_line(err)}") from None
+            try:
+                saved = self.manager.restore(step, args=ocp.args.StandardRestore())
+                restored = restore_by_name(abstract, saved)
+            except (KeyError, IndexError, TypeError, ValueError) as by_name:
+                raise CheckpointError(
+                    f"checkpoint {step} in {self.path} cannot be restored into this run's "
+                    f"state: {one_line(err)} (by field name: {one_line(by_name)})") from None
         return jax.tree.map(lambda t, r: t if _is_empty(t) else r, template, restored)
 
     def close(self) -> None:
