@@ -120,17 +120,16 @@ class I210ImitationEnv(AccelerationImitationEnv):
         check_literals(self)
         if not self.count_at < self.length:
             raise fail("count_at", self.count_at, f"< length = {self.length:g} m")
-        self._build()  # refuses bad road arguments (one line)
-
-    def _build(self) -> tuple[Scenario, SimParams]:
+        # built once, here (the builder refuses bad road arguments and is not traceable)
         scenario, sim = i210(self.num_lanes, self.length, av_fraction=self.av_fraction,
                              slow_length=self.slow_length, num_slots=self.num_slots,
                              av_controller="external")
-        return scenario, sim.replace(av_accel_min=-3.0, av_accel_max=1.0)
+        object.__setattr__(self, "_built", (scenario, sim.replace(av_accel_min=-3.0,
+                                                                  av_accel_max=1.0)))
 
     @property
     def scenario(self) -> Scenario:
-        return self._build()[0]
+        return self._built[0]
 
     @property
     def edges(self) -> np.ndarray:
@@ -139,7 +138,7 @@ class I210ImitationEnv(AccelerationImitationEnv):
         return (np.arange(count + 1) * self.segment_length).astype(np.float32)
 
     def default_params(self) -> I210ImitationParams:
-        return I210ImitationParams(sim=self._build()[1], obs=ObservationParams())
+        return I210ImitationParams(sim=self._built[1], obs=ObservationParams())
 
     def check_params(self, params: I210ImitationParams) -> None:
         validate(params)
