@@ -1,12 +1,19 @@
 """Leaders and followers of every vehicle in its own lane and the lanes beside it, by one sort.
 
 Multi-lane slots are in no particular order, so each search starts from a sort of the active
-slots by (lane, position) (``sort_lanes``; free slots go last). In that order a vehicle's leader
-in its own lane is the next entry of the same lane and its follower the previous one (wrapping
-within the lane on a ring); in another lane k its leader is the first entry of lane k ahead of
-it, found by a binary search (``jnp.searchsorted``) in the sorted positions with the other lanes
-masked to -inf / +inf, and its follower the entry before that. Fixed shapes, no loop over
-vehicles: O(N log N) per step for N slots and a small static number of lanes L.
+slots by position alone (``position_order``; free slots last). Lanes then only need counting: a
+running count of each lane's vehicles along that order places every vehicle in (lane, position)
+order (``sort_lanes``, a counting sort: no second sort). In that order a vehicle's leader in its
+own lane is the next entry of the same lane and its follower the previous one (wrapping within
+the lane on a ring); in another lane k its leader is the first entry of lane k ahead of it, at
+the count of lane-k vehicles at or behind its position (read from the running counts at the
+first position-sorted entry ahead of it), and its follower the entry before that. Fixed shapes,
+no loop over vehicles: O(N log N) per step for N slots and a small static number of lanes L.
+
+The sort's key holds no lane, so a lane change leaves it valid: the lane-change step (before
+the changes) and the leader search (after them) sort the same positions, and XLA computes that
+sort once per step (common-subexpression elimination inside ``jit``; one ``sort`` per step in
+the compiled step, ``tests/test_neighbour_sort.py``).
 
 A neighbour at exactly the same position in another lane counts as a follower (its gap is then
 negative: a change beside it is never safe). Where there is none, the slot is ``NO_LEADER``, the
@@ -32,13 +39,18 @@ OFFSETS = (-1, 0, 1)
 class SortedLanes:
     """Active slots in (lane, position) order: ``order`` (N,) slots, ``rank`` (N,) each slot's
     place in it, ``lane`` / ``position`` (N,) in that order (free slots carry lane L and go last),
-    ``first`` (L + 1,) the rank where each lane begins (``first[L]`` = active vehicles)."""
+    ``first`` (L + 1,) the rank where each lane begins (``first[L]`` = active vehicles);
+    ``behind`` (N + 1, L + 1): [q, k] the vehicles of lane k among the first q of the position
+    order, and ``upper`` (N,) per slot the length of the position order's prefix at or behind
+    it (its count of vehicles in lane k at or behind it is ``behind[upper, k]``)."""
 
     order: jnp.ndarray
     rank: jnp.ndarray
     lane: jnp.ndarray
     position: jnp.ndarray
     first: jnp.ndarray
+    behind: jnp.ndarray
+    upper: jnp.ndarray
 
 
 @struct.dataclass
@@ -54,15 +66,31 @@ class Neighbours:
     follower_speed: jnp.ndarray
 
 
+def position_order(state: TrafficState):
+    """(N,) slots sorted by position (ties: lower slot first), free slots last, and (N,) their
+    sorted positions (free: +inf). Lanes play no part, so it holds across lane changes."""
+    key = jnp.where(state.active, state.position, jnp.inf)
+    return jax.lax.sort((key, jnp.arange(state.num_slots, dtype=jnp.int32)), num_keys=1)[::-1]
+
+
 def sort_lanes(num_lanes: int, state: TrafficState) -> SortedLanes:
-    """Sort the slots by (lane, position), free slots last."""
+    """Order the slots by (lane, position), free slots last: the position order
+    (``position_order``) counted per lane (a stable counting sort by lane)."""
     n = state.num_slots
-    key = jnp.where(state.active, state.lane, num_lanes).astype(jnp.int32)
-    lane, position, order = jax.lax.sort(
-        (key, state.position, jnp.arange(n, dtype=jnp.int32)), num_keys=2)
-    rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
-    first = jnp.searchsorted(lane, jnp.arange(num_lanes + 1, dtype=jnp.int32), side="left")
-    return SortedLanes(order, rank, lane, position, first.astype(jnp.int32))
+    by_position, key = position_order(state)
+    lane_p = jnp.where(state.active, state.lane, num_lanes).astype(jnp.int32)[by_position]
+    one_hot = (lane_p[:, None] == jnp.arange(num_lanes + 1, dtype=jnp.int32)).astype(jnp.int32)
+    behind = jnp.concatenate([jnp.zeros((1, num_lanes + 1), jnp.int32),
+                              jnp.cumsum(one_hot, axis=0, dtype=jnp.int32)])
+    first = jnp.concatenate([jnp.zeros(1, jnp.int32),
+                             jnp.cumsum(behind[n], dtype=jnp.int32)])[: num_lanes + 1]
+    rank_p = first[lane_p] + jnp.take_along_axis(behind[:n], lane_p[:, None], axis=1)[:, 0]
+    rank = jnp.zeros(n, jnp.int32).at[by_position].set(rank_p)
+    order = jnp.zeros(n, jnp.int32).at[rank_p].set(by_position)
+    upper = jnp.searchsorted(key, jnp.where(state.active, state.position, jnp.inf),
+                             side="right").astype(jnp.int32)
+    return SortedLanes(order, rank, jnp.where(state.active, state.lane, num_lanes)[order],
+                       state.position[order], first, behind, upper)
 
 
 def _resolve(network: Network, s: SortedLanes, lane, rank, lead: bool):
@@ -116,11 +144,7 @@ def other_lane(network: Network, s: SortedLanes, state: TrafficState, offset: in
     target = state.lane + offset
     valid = (target >= 0) & (target < network.num_lanes)
     k = jnp.clip(target, 0, network.num_lanes - 1)
-    lanes = jnp.arange(network.num_lanes, dtype=jnp.int32)[:, None]
-    masked = jnp.where(s.lane[None] < lanes, -jnp.inf,
-                       jnp.where(s.lane[None] > lanes, jnp.inf, s.position[None]))
-    ahead = jax.vmap(lambda keys: jnp.searchsorted(keys, state.position, side="right"))(masked)
-    j = jnp.take_along_axis(ahead, k[None], axis=0)[0]
+    j = s.first[k] + s.behind[s.upper, k]  # the first of lane k ahead, in (lane, position) order
     leader = _resolve(network, s, k, j, lead=True)
     follower = _resolve(network, s, k, j - 1, lead=False)
     return jnp.where(valid, leader, NO_LEADER), jnp.where(valid, follower, NO_LEADER)
