@@ -44,7 +44,8 @@ def stop_and_go_cycles(time, speed, position, active, x0, window=10.0) -> int:
 
 def report(folder: Path, at: float, warmup: float, wave_at: float | None) -> dict:
     data = np.load(folder / "trajectory.npz")
-    metrics = json.loads((folder / "metrics.json").read_text())
+    path = folder / "metrics.json"
+    metrics = json.loads(path.read_text()) if path.exists() else {}
     t, x, v, lane, act = (data[k] for k in ("time", "position", "speed", "lane", "active"))
     keep = t >= t[0] + warmup
     waiting = data["waiting"][keep] if "waiting" in data else None  # older runs lack it
