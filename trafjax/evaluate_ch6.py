@@ -80,10 +80,14 @@ def drive_env(drive: str | Path, controller: str, expert: str = "global"):
 
 
 def evaluate_drive(drive: str | Path, controller: str, seed: int = 0,
-                   expert: str = "global") -> dict:
+                   expert: str = "global", noise: float | None = None) -> dict:
     """Table 6.4's columns on one drive (see the module docstring); a run folder's seeds are
-    averaged, each seed's numbers under ``per_seed``."""
+    averaged, each seed's numbers under ``per_seed``. ``noise``: the humans' acceleration noise
+    std (m/s^2) instead of the env's 0.3 (0: the deterministic rollouts of the optimal-control
+    bound)."""
     env, params, run = drive_env(drive, controller, expert)
+    if noise is not None:
+        params = params.replace(sim=params.sim.replace(noise=noise))
     env.check_params(params)
     key = jax.random.PRNGKey(seed)
     if run is None:
