@@ -142,7 +142,10 @@ def _gains(accel_fn, network: Network, params, state: TrafficState, nb: Neighbou
         a_self_new, a_n, a_n_new = a[3 + 3 * i], a[4 + 3 * i], a[5 + 3 * i]
         lead_gap, v_lead = ahead[i]
         n, n_gap, v_n = nb.follower[row], nb.follower_gap[row], nb.follower_speed[row]
-        margin, safe = mobil(lc, a_self_new - a[0], a_n_new - a_n, a_old_gain, a_n_new,
+        # the new follower brakes at most to a stop in one step: a stopped one (a follower
+        # yielding to this merger) is never asked to brake, whatever its model says
+        braking = jnp.maximum(a_n_new, -v_n / dt)
+        margin, safe = mobil(lc, a_self_new - a[0], a_n_new - a_n, a_old_gain, braking,
                              OFFSETS[row])
         safe &= (lead_gap > 0.0) & (n_gap > 0.0)  # and neither can be forced into an overlap:
         safe &= v <= models.safe_velocity(v, v_lead, lead_gap, dt)
