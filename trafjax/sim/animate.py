@@ -28,7 +28,7 @@ from trafjax.sim.plot import SPEED_CMAP, RoadLayout
 from trafjax.sim.state import AV
 from trafjax.validation import ValidationError
 
-MAX_FRAMES = 200  # a 5-lane road at 200 frames is about 2 MB
+MAX_FRAMES = 120  # a 5-lane road 800 m long at 120 frames is about 2 MB
 MAX_FPS = 50
 CAR_HALF_WIDTH = 0.3  # lanes: a vehicle is drawn 0.6 lane widths wide
 DPI = 80
