@@ -159,7 +159,8 @@ def test_scenario_invariants(name):
 
 def test_forced_merge_completes_in_free_traffic():
     scenario, base, run = compiled("merge")
-    road = base.road.replace(inflow_rate=jnp.asarray([300.0, 600.0]))  # traced: no recompile
+    # traced: no recompile (a NumPy array like the builder's; a jax.Array compiled once more)
+    road = base.road.replace(inflow_rate=np.asarray([300.0, 600.0], np.float32))
     params = base.replace(road=road)
     final, frames = run(params, scenario.init(params), jax.random.PRNGKey(1))
     check_invariants(scenario, params, final, frames)
