@@ -44,6 +44,7 @@ from trafjax.sim.bottleneck import (
 from trafjax.sim.scenarios import Scenario
 from trafjax.sim.segment_speeds import simulated_segment_speeds
 from trafjax.sim.state import AV
+from trafjax.sim.step import SimParams
 from trafjax.validation import (
     NON_NEGATIVE_INT,
     POSITIVE,
@@ -114,15 +115,8 @@ class BottleneckImitationEnv(ImitationEnv):
     def default_params(self) -> BottleneckImitationParams:
         return BottleneckImitationParams(bottleneck=self._build()[1], obs=ObservationParams())
 
-    def check_params(self, params: BottleneckImitationParams) -> None:
-        validate(params)
-        self.scenario.check_params(params.bottleneck.sim)
-
-    def sim_params(self, params):
+    def sim_params(self, params: BottleneckImitationParams) -> SimParams:
         return params.bottleneck.sim
-
-    def obs_params(self, params):
-        return params.obs
 
     def reset(self, key, params: BottleneckImitationParams):
         key_T, key_warm = jax.random.split(key)

@@ -140,16 +140,6 @@ class I210ImitationEnv(AccelerationImitationEnv):
     def default_params(self) -> I210ImitationParams:
         return I210ImitationParams(sim=self._built[1], obs=ObservationParams())
 
-    def check_params(self, params: I210ImitationParams) -> None:
-        validate(params)
-        self.scenario.check_params(params.sim)
-
-    def sim_params(self, params):
-        return params.sim
-
-    def obs_params(self, params):
-        return params.obs
-
     def episode_sim(self, params: I210ImitationParams, drawn) -> SimParams:
         """The simulation params of an episode whose draw is ``drawn`` = [inflow veh/h/lane,
         downstream speed m/s]."""

@@ -40,7 +40,8 @@ from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
 from trafjax.sim import energy, experts, models
 from trafjax.sim.segment_speeds import window_mean_speed
 from trafjax.sim.state import AV, TrafficState
-from trafjax.validation import FINITE, POSITIVE, Validated, checked, fail
+from trafjax.sim.step import SimParams
+from trafjax.validation import FINITE, POSITIVE, Validated, checked, fail, validate
 
 Controller = Literal["policy", "expert", "human"]
 Expert = Literal["global", "follower_stopper"]
@@ -112,7 +113,9 @@ class ImitationEnv(Env):
     ``expert``, ``temporal``, ``max_av``, ``horizon`` and: ``rows(state, params)`` -> (slots
     (max_av,), valid (max_av,)), ``segment_profile(state, params)`` -> (positions, speeds),
     ``advance(key, state, av_accel, controlled, params)`` -> traffic, ``zone(traffic, params)`` (the
-    vehicles evaluated, (N,) bool) and ``obs_params(params)`` / ``sim_params(params)``."""
+    vehicles evaluated, (N,) bool) and a ``scenario``. Their params hold the simulator's params as
+    ``sim`` and the observation's as ``obs`` (``sim_params`` / ``obs_params`` read them; an env
+    that keeps them elsewhere overrides these)."""
 
     controller: Controller
     expert: Expert
@@ -122,6 +125,16 @@ class ImitationEnv(Env):
     @property
     def obs_dim(self) -> int:
         return NUM_FEATURES * (NUM_FRAMES if self.temporal else 1)
+
+    def sim_params(self, params) -> SimParams:
+        return params.sim
+
+    def obs_params(self, params) -> ObservationParams:
+        return params.obs
+
+    def check_params(self, params) -> None:
+        validate(params)
+        self.scenario.check_params(self.sim_params(params))
 
     def observation_space(self, params) -> Box:
         return Box(np.float32(0.0), np.float32(np.inf), (self.max_av, self.obs_dim))

@@ -114,16 +114,6 @@ class PlatoonImitationEnv(ImitationEnv):
             segment_positions=jnp.asarray(segments["positions"]),
             segment_table=jnp.asarray(segments["speeds"]))
 
-    def check_params(self, params: PlatoonImitationParams) -> None:
-        validate(params)
-        self.scenario.check_params(params.sim)
-
-    def sim_params(self, params):
-        return params.sim
-
-    def obs_params(self, params):
-        return params.obs
-
     def reset(self, key, params: PlatoonImitationParams):
         del key  # the platoon starts at equilibrium behind the leader: nothing random
         traffic = self.scenario.init(params.sim)
