@@ -17,16 +17,26 @@ from collections.abc import Iterator
 from pathlib import Path
 
 
+def new_file_mode() -> int:
+    """The permissions ``open(path, "w")`` gives a new file: 0o666 less the process umask
+    (``mkstemp``'s own 0o600 would hide every output from the other users of a machine)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` (same suffix, so writers that pick a format from
-    it still work); on a clean exit it replaces ``path``, on an error it is removed."""
+    it still work); on a clean exit it replaces ``path`` with the permissions of a plainly
+    written file, on an error it is removed."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
     os.close(fd)
     tmp = Path(tmp)
     try:
         yield tmp
+        os.chmod(tmp, new_file_mode())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
