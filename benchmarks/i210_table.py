@@ -91,7 +91,7 @@ def controller_rows(env, params, label, policies, pairs, seeds, penetration) -> 
 def table(runs: list[str], pairs, seeds: int, penetration: float, small: bool) -> list[dict]:
     from trafjax import runner  # benchmarks may load runs
 
-    loaded = [(r, runner.load_run(r)) for r in runs]
+    loaded = [(r, runner.load_run(r, prepare=False)) for r in runs]  # warm-ups per pair
     base = loaded[0][1].env if loaded else I210ImitationEnv(**(SMALL if small else {}))
     params = loaded[0][1].env_params if loaded else base.default_params()
     rows = []

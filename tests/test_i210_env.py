@@ -117,3 +117,22 @@ def test_no_recompilation_when_params_change(episode):
         obs=params.obs.replace(follower_stopper=params.obs.follower_stopper.replace(c=0.0)))
     step(key, start, action, changed)
     assert step._cache_size() == 1
+
+
+def test_warm_bank_covers_the_grid_and_resets_start_from_it():
+    """``warm_bank`` = 1 on a two-pair grid: the bank holds one warm-up per pair, each equal to
+    the warm-up of that pair, and a reset starts from one of the bank's states."""
+    env = I210ImitationEnv(controller="expert", warm_bank=1, **{**SMALL, "warmup_steps": 40})
+    params = env.default_params().replace(inflow_min=2000.0, inflow_max=2050.0,
+                                          downstream_min=6.0, downstream_max=6.0)
+    assert env.default_params().warm is None
+    bank = env.prepare_params(params).warm
+    np.testing.assert_array_equal(np.asarray(bank.drawn), [[2000.0, 6.0], [2050.0, 6.0]])
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    again = jax.jit(env.warm_up)(params, bank.drawn[1], keys[1])
+    np.testing.assert_array_equal(np.asarray(again.position), np.asarray(bank.traffic.position[1]))
+    _, state = jax.jit(env.reset)(jax.random.PRNGKey(5), params.replace(warm=bank))
+    i = int(np.flatnonzero(np.asarray(bank.drawn[:, 0]) == float(state.drawn[0]))[0])
+    np.testing.assert_array_equal(np.asarray(state.traffic.position),
+                                  np.asarray(bank.traffic.position[i]))
+    assert int(jnp.sum(state.traffic.active)) > 5

@@ -106,9 +106,10 @@ def check_seed(seed) -> None:
                               "(a PRNG key holds 32 bits)")
 
 
-def build(experiment: Experiment, seed: int = 0) -> Run:
+def build(experiment: Experiment, seed: int = 0, prepare: bool = True) -> Run:
     """The env, env params and trainer of ``experiment``: every config check happens here,
-    before anything is compiled or written."""
+    before anything is compiled or written. ``prepare``: run the env's one-off
+    ``prepare_params`` (off for evaluations that do not need it, e.g. a warm-start bank)."""
     check_seed(seed)
     env, env_params = make(experiment.env, **experiment.env_options)
     if experiment.env_params:
@@ -117,6 +118,8 @@ def build(experiment: Experiment, seed: int = 0) -> Run:
         except (TypeError, ValueError) as err:
             raise ValueError(f"bad env_params {experiment.env_params}: {err}") from None
         env.check_params(env_params)
+    if prepare:
+        env_params = env.prepare_params(env_params)
     config, inputs = experiment.config, {}
     if experiment.algorithm == "hierarchy" and config.frozen_worker:  # worker transfer
         inputs["frozen_worker"] = load_frozen_worker(config.frozen_worker,
@@ -160,9 +163,9 @@ def read_config(run_dir: str | Path) -> tuple[Experiment, int]:
         raise RunFolderError(f"{path} is damaged ({one_line(err)})") from None
 
 
-def load_run(run_dir: str | Path) -> Run:
-    """Rebuild the ``Run`` of a run folder from its ``config.json``."""
-    return build(*read_config(run_dir))
+def load_run(run_dir: str | Path, prepare: bool = True) -> Run:
+    """Rebuild the ``Run`` of a run folder from its ``config.json`` (``prepare``: as ``build``)."""
+    return build(*read_config(run_dir), prepare=prepare)
 
 
 def restore_final_states(run: Run, run_dir: str | Path):

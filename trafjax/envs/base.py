@@ -99,6 +99,12 @@ class Env:
         the road). Called where params enter: ``make``, the runner, the Gymnasium adapter."""
         validate(params)
 
+    def prepare_params(self, params):
+        """``params`` with what an env computes once on the host before training (e.g. a bank of
+        warmed-up traffic states); called by the runner after the overrides and the checks.
+        Default: ``params`` unchanged."""
+        return params
+
     @property
     def unwrapped(self) -> Env:
         return self
@@ -131,6 +137,9 @@ class Wrapper(Env):
 
     def check_params(self, params) -> None:
         self.env.check_params(params)
+
+    def prepare_params(self, params):
+        return self.env.prepare_params(params)
 
     @property
     def unwrapped(self) -> Env:

@@ -70,9 +70,20 @@ SPEED = Range(0.0, 40.0, low_open=True)  # m/s
 
 
 @struct.dataclass
+class WarmStarts:
+    """Warmed-up traffic states: ``traffic`` (K, ...) the states after the warm-up and ``drawn``
+    (K, 2) their boundary conditions [inflow veh/h/lane, downstream speed m/s]."""
+
+    traffic: TrafficState
+    drawn: jnp.ndarray
+
+
+@struct.dataclass
 class I210ImitationParams(Validated):
     """Traced constants: the simulation (its inflow and downstream limit are redrawn at each
-    reset), the observation and expert, the boundary-condition grid and the segment refresh."""
+    reset), the observation and expert, the boundary-condition grid and the segment refresh;
+    ``warm``: the warm-start bank of ``I210ImitationEnv.prepare_params`` (None: every reset
+    warms up)."""
 
     sim: SimParams
     obs: ObservationParams
@@ -83,6 +94,7 @@ class I210ImitationParams(Validated):
     downstream_max: float = checked(7.0, SPEED, "m/s")  # >= downstream_min
     downstream_step: float = checked(1.0, POSITIVE, "m/s")
     segment_refresh: float = checked(10.0, POSITIVE, "s")
+    warm: WarmStarts | None = None
 
     def check(self):
         if not self.inflow_max >= self.inflow_min:
@@ -96,6 +108,20 @@ def grid_draw(key, low, high, step):
     """A uniform draw from {low, low + step, ..., <= high} (traced bounds)."""
     count = jnp.floor((high - low) / step + 1e-4).astype(jnp.int32) + 1
     return low + step * jax.random.randint(key, (), 0, count)
+
+
+def grid_values(low: float, high: float, step: float) -> np.ndarray:
+    """The values {low, low + step, ..., <= high} that ``grid_draw`` draws from (host)."""
+    return low + step * np.arange(int(np.floor((high - low) / step + 1e-4)) + 1)
+
+
+def boundary_pairs(params: I210ImitationParams) -> np.ndarray:
+    """(K, 2) every [inflow veh/h/lane, downstream speed m/s] pair of the params' grid."""
+    inflow = grid_values(float(params.inflow_min), float(params.inflow_max),
+                         float(params.inflow_step))
+    down = grid_values(float(params.downstream_min), float(params.downstream_max),
+                       float(params.downstream_step))
+    return np.stack(np.meshgrid(inflow, down, indexing="ij"), -1).reshape(-1, 2)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,6 +139,7 @@ class I210ImitationEnv(AccelerationImitationEnv):
     controller: Controller = "policy"
     expert: Expert = "follower_stopper"
     temporal: bool = True
+    warm_bank: int = checked(0, NON_NEGATIVE_INT)  # warm-ups per grid pair; 0: one per reset
     name: str = "i210-imitation-v0"
 
     def __post_init__(self):
@@ -148,20 +175,46 @@ class I210ImitationEnv(AccelerationImitationEnv):
                             limit_speeds=jnp.asarray(road.limit_speeds).at[-1].set(drawn[1]))
         return params.sim.replace(road=road)
 
-    def reset(self, key, params: I210ImitationParams):
-        k_in, k_down, k_warm = jax.random.split(key, 3)
-        drawn = jnp.stack([
-            grid_draw(k_in, params.inflow_min, params.inflow_max, params.inflow_step),
-            grid_draw(k_down, params.downstream_min, params.downstream_max,
-                      params.downstream_step)])
+    def warm_up(self, params: I210ImitationParams, drawn, key) -> TrafficState:
+        """The traffic after ``warmup_steps`` from the empty road, every AV driving as a human,
+        under the boundary conditions ``drawn`` = [inflow veh/h/lane, downstream speed m/s]."""
         sim, none = self.episode_sim(params, drawn), jnp.zeros(self.num_slots, bool)
 
-        def warm(traffic, k):  # every AV drives as a human
+        def warm(traffic, k):
             return step_controlled(self.scenario.sim, sim, traffic, k,
                                    jnp.zeros(self.num_slots), none), None
 
         traffic, _ = jax.lax.scan(warm, self.scenario.init(sim),
-                                  jax.random.split(k_warm, self.warmup_steps))
+                                  jax.random.split(key, self.warmup_steps))
+        return traffic
+
+    def prepare_params(self, params: I210ImitationParams) -> I210ImitationParams:
+        """With ``warm_bank`` = n > 0: ``params`` with a bank of n warm-ups (fixed keys, so a
+        resumed run gets the same bank) of every boundary-condition pair of the grid; each reset
+        then starts from one of them at random instead of warming up (as the thesis code's
+        non-Flow ring starts from precomputed warmed-up states). The pairs are drawn as
+        uniformly as by the warm-up at each reset; what the bank loses is the variety of warm-up
+        noise: n states per pair instead of a fresh one per episode."""
+        if self.warm_bank == 0:
+            return params
+        drawn = jnp.asarray(np.repeat(boundary_pairs(params), self.warm_bank, axis=0),
+                            jnp.float32)
+        keys = jax.random.split(jax.random.PRNGKey(0), drawn.shape[0])
+        traffic = jax.jit(jax.vmap(self.warm_up, in_axes=(None, 0, 0)))(params, drawn, keys)
+        return params.replace(warm=WarmStarts(traffic, drawn))
+
+    def reset(self, key, params: I210ImitationParams):
+        k_in, k_down, k_warm = jax.random.split(key, 3)
+        if params.warm is None:
+            drawn = jnp.stack([
+                grid_draw(k_in, params.inflow_min, params.inflow_max, params.inflow_step),
+                grid_draw(k_down, params.downstream_min, params.downstream_max,
+                          params.downstream_step)])
+            traffic = self.warm_up(params, drawn, k_warm)
+        else:
+            i = jax.random.randint(k_in, (), 0, params.warm.drawn.shape[0])
+            drawn = params.warm.drawn[i]
+            traffic = jax.tree.map(lambda leaf: leaf[i], params.warm.traffic)
         state = self.initial_state(traffic, jnp.zeros(self.edges.shape[0] - 1), drawn=drawn)
         state = state.replace(segment_speed=self.measure_segments(state, params))
         return self.observe(params, state), state
