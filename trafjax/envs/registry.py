@@ -7,8 +7,14 @@ from collections.abc import Callable
 
 from trafjax.envs.base import Env
 from trafjax.envs.bottleneck import BottleneckImitationEnv
+from trafjax.envs.flow_bottleneck import (
+    FlowBottleneck1Env,
+    FlowBottleneck2Env,
+    FlowBottleneckEnv,
+)
 from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
 from trafjax.envs.i210 import I210ImitationEnv
+from trafjax.envs.merge import Merge1Env, Merge2Env, MergeEnv
 from trafjax.envs.platoon import PlatoonImitationEnv
 from trafjax.envs.ring import RingEnv
 from trafjax.validation import ValidationError
@@ -37,6 +43,12 @@ REGISTRY: dict[str, Callable[..., Env]] = {
     "platoon-imitation-v0": PlatoonImitationEnv,
     "bottleneck-imitation-v0": BottleneckImitationEnv,
     "i210-imitation-v0": I210ImitationEnv,
+    "merge0-v0": MergeEnv,
+    "merge1-v0": Merge1Env,
+    "merge2-v0": Merge2Env,
+    "bottleneck0-v0": FlowBottleneckEnv,
+    "bottleneck1-v0": FlowBottleneck1Env,
+    "bottleneck2-v0": FlowBottleneck2Env,
     "ant-maze-v0": _ant("AntMazeEnv"),
     "ant-four-rooms-v0": _ant("AntFourRoomsEnv"),
     "ant-gather-v0": _ant("AntGatherEnv"),
