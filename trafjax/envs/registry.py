@@ -12,6 +12,8 @@ from trafjax.envs.flow_bottleneck import (
     FlowBottleneck2Env,
     FlowBottleneckEnv,
 )
+from trafjax.envs.grid import Grid1Env, GridEnv
+from trafjax.envs.figure_eight import FigureEight1Env, FigureEight2Env, FigureEightEnv
 from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
 from trafjax.envs.i210 import I210ImitationEnv
 from trafjax.envs.merge import Merge1Env, Merge2Env, MergeEnv
@@ -49,6 +51,11 @@ REGISTRY: dict[str, Callable[..., Env]] = {
     "bottleneck0-v0": FlowBottleneckEnv,
     "bottleneck1-v0": FlowBottleneck1Env,
     "bottleneck2-v0": FlowBottleneck2Env,
+    "grid0-v0": GridEnv,
+    "grid1-v0": Grid1Env,
+    "figureeight0-v0": FigureEightEnv,
+    "figureeight1-v0": FigureEight1Env,
+    "figureeight2-v0": FigureEight2Env,
     "ant-maze-v0": _ant("AntMazeEnv"),
     "ant-four-rooms-v0": _ant("AntFourRoomsEnv"),
     "ant-gather-v0": _ant("AntGatherEnv"),
