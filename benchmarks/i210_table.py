@@ -2,6 +2,7 @@
 
     python benchmarks/i210_table.py [--run runs/dagger_i210 ...] [--pairs 2100:5,2300:7]
                                     [--seeds 1] [--penetration 0.05] [--small] [--json FILE]
+                                    [--figures DIR]
 
 For each controller (``human``: every AV drives as a human; ``expert``: FollowerStopper with gap
 recovery and the downstream U; each ``--run`` folder: every training seed's policy) and each
@@ -11,7 +12,8 @@ mean |acceleration| of all vehicles (m/s^2) and the throughput at ``count_at`` (
 the thesis's Fig. 5.4 averages beside (29.6 / 34.5 / 34.4 mpg; 0.604 / 0.242 / 0.240 m/s^2;
 throughput about -2%). The env is a run's own (its road and options) or, without ``--run``, the
 default one (``--small``: a 2-lane 600 m road, for trying the script). ``--penetration`` sets the
-AV share of the inflow (Fig. 5.5) without recompiling.
+AV share of the inflow (Fig. 5.5) without recompiling. ``--figures DIR``: per-lane time-space
+diagrams (Fig. 5.1 / 5.3) of one episode of each controller at the first pair, the AVs in black.
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ import numpy as np
 from trafjax import compile_cache
 from trafjax.envs.i210 import I210ImitationEnv
 from trafjax.rl.trainer import policy_episode
+from trafjax.sim import plot
+from trafjax.sim.state import AV
+from trafjax.sim.step import Frame
 
 THESIS = {"human": (29.6, 0.604), "expert": (34.5, 0.242), "imitated": (34.4, 0.240)}
 SMALL = {"num_lanes": 2, "length": 600.0, "slow_length": 100.0, "num_slots": 120, "max_av": 8,
@@ -88,21 +93,48 @@ def controller_rows(env, params, label, policies, pairs, seeds, penetration) -> 
     return rows
 
 
-def table(runs: list[str], pairs, seeds: int, penetration: float, small: bool) -> list[dict]:
+def zero_policy(env, params):
+    """Zero actions (ignored by the human and expert controllers)."""
+    zero = jnp.zeros(env.action_space(params).shape)
+    return lambda obs: zero
+
+
+def timespace(env, params, policy, path: Path, title: str, every: int = 2) -> None:
+    """Per-lane time-space diagram of one episode (key 0) of ``policy``, every ``every``-th
+    step, the AVs in black."""
+    frames, _ = jax.jit(lambda k: policy_episode(
+        env, params, policy, k, lambda step: Frame.of(step.state.traffic)))(jax.random.PRNGKey(0))
+    f = jax.tree.map(lambda x: np.asarray(x)[::every], frames)
+    plot.lane_time_space_diagrams(f.time, f.position, f.speed, f.active, f.lane,
+                                  plot.RoadLayout.of(params.sim.road, ring=False),
+                                  marked=f.kind == AV, title=title, path=path, max_speed=30.0)
+
+
+def table(runs: list[str], pairs, seeds: int, penetration: float, small: bool,
+          figures: Path | None = None) -> list[dict]:
     from trafjax import runner  # benchmarks may load runs
 
     loaded = [(r, runner.load_run(r, prepare=False)) for r in runs]  # warm-ups per pair
     base = loaded[0][1].env if loaded else I210ImitationEnv(**(SMALL if small else {}))
     params = loaded[0][1].env_params if loaded else base.default_params()
+    q, d = pairs[0]
     rows = []
     for label in ("human", "expert"):
         env = dataclasses.replace(base, controller=label)
         rows += controller_rows(env, params, label, None, pairs, seeds, penetration)
+        if figures is not None:
+            timespace(env, at_pair(params, q, d, penetration), zero_policy(env, params),
+                      figures / f"i210_{label}.png", f"{label}, {q:.0f} veh/h/lane, {d:.0f} m/s")
     for folder, run in loaded:
         env = dataclasses.replace(run.env, controller="policy")
         states = runner.restore_final_states(run, folder)
         rows += controller_rows(env, run.env_params, folder, (run.trainer.policy, states),
                                 pairs, seeds, penetration)
+        if figures is not None:
+            first = jax.tree.map(lambda x: x[0], states)
+            timespace(env, at_pair(run.env_params, q, d, penetration), run.trainer.policy(first),
+                      figures / f"i210_{Path(folder).name}.png",
+                      f"{Path(folder).name}, {q:.0f} veh/h/lane, {d:.0f} m/s")
     return rows
 
 
@@ -141,10 +173,13 @@ def main() -> None:
     p.add_argument("--penetration", type=float, default=0.05, help="AV share of the inflow")
     p.add_argument("--small", action="store_true", help="without --run: the small road")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--figures", type=Path, default=None, help="folder for time-space diagrams")
     args = p.parse_args()
     compile_cache.enable()
     start = time.perf_counter()
-    rows = table(args.run, args.pairs, args.seeds, args.penetration, args.small)
+    if args.figures is not None:
+        args.figures.mkdir(parents=True, exist_ok=True)
+    rows = table(args.run, args.pairs, args.seeds, args.penetration, args.small, args.figures)
     print_rows(rows)
     print(f"wall time {time.perf_counter() - start:.0f} s (compile included)")
     if args.json is not None:
