@@ -33,6 +33,7 @@ from tqdm import tqdm
 from trafjax.checkpoint import Checkpointer, CheckpointError, damage, open_checkpoints, saved_steps
 from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
+from trafjax.envs.traffic import fixed_horizon
 from trafjax.experiments import Experiment, algorithm_module, from_dict
 from trafjax.fileio import write_text_atomic
 from trafjax.guards import Interrupted, NonFiniteError, stop_requests
@@ -188,7 +189,7 @@ def chunk_length(num_iterations: int) -> int:
 def make_evaluator(run: Run):
     """Compiled periodic evaluation: one episode of each seed's deterministic policy, vmapped
     over seeds -> (seeds,) returns. None for envs without a fixed ``horizon``."""
-    env, params, horizon = run.env, run.env_params, getattr(run.env, "horizon", None)
+    env, params, horizon = run.env, run.env_params, fixed_horizon(run.env)
     if horizon is None:
         return None
 

@@ -28,6 +28,7 @@ from pathlib import Path
 
 from trafjax import compile_cache, experiments, runfolder, runner
 from trafjax.checkpoint import CheckpointError
+from trafjax.envs.traffic import HasScenario, fixed_horizon
 from trafjax.fileio import atomic_path, write_text_atomic
 from trafjax.guards import NonFiniteError
 from trafjax.runfolder import LEARNING_CURVE, TIMESPACE, RunFolderError
@@ -102,7 +103,7 @@ def plot_results(run, states, out: Path) -> None:
     """Learning curve, and a time-space diagram of seed 0's policy on traffic envs (each
     written atomically)."""
     runfolder.learning_curve(out, out / LEARNING_CURVE)
-    if hasattr(run.env, "scenario") and hasattr(run.env, "horizon"):
+    if isinstance(run.env, HasScenario) and fixed_horizon(run.env) is not None:
         from trafjax.evaluate import policy_timespace
 
         with atomic_path(out / TIMESPACE) as tmp:

@@ -41,6 +41,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from trafjax.envs.expert import ExpertEnv
+from trafjax.envs.traffic import fixed_horizon
 from trafjax.imitation import dataset
 from trafjax.rl import networks as nets
 from trafjax.rl import optim, replay
@@ -105,7 +106,7 @@ def make_train(config: ImitationConfig, env, env_params) -> Trainer:
     (..., obs_dim), a bounded Box of actions (..., act_dim) with the same leading axes, a fixed
     ``horizon``); -> a ``Trainer`` over ``ImitationState``."""
     check_config_type(config, ImitationConfig)
-    if not isinstance(env, ExpertEnv) or not isinstance(getattr(env, "horizon", None), int):
+    if not isinstance(env, ExpertEnv) or fixed_horizon(env) is None:
         raise ValidationError(f"{type(env).__name__} is not an ExpertEnv with a fixed horizon; "
                               "imitation needs an env whose expert labels its states")
     obs_shape = env.observation_space(env_params).shape
