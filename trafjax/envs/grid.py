@@ -36,6 +36,8 @@ from trafjax.sim.scenarios import VEHICLE_LENGTH
 from trafjax.sim.step import SimParams
 from trafjax.validation import POSITIVE, POSITIVE_INT, Range, Validated, checked, fail, validate
 
+OBS_HIGH = 3.0  # every feature is a fraction in [0, 1] but for noisy overspeeds; Flow's bound
+
 
 @struct.dataclass
 class GridParams(Validated):
@@ -108,7 +110,7 @@ class GridEnv(Env):
         return 3 * 4 * self.num_observed * m + 2 * num_edges + 3 * m
 
     def observation_space(self, params) -> Box:
-        return Box(0.0, np.inf, (self.obs_size,))
+        return Box(0.0, OBS_HIGH, (self.obs_size,))
 
     def action_space(self, params) -> Box:
         return Box(np.float32(-1.0), np.float32(1.0), (self.num_lights,))
@@ -144,7 +146,7 @@ class GridEnv(Env):
                  density[real], (mean_v / geo.speed_limit)[real],
                  last_change, signals.next_green_axis(phase), yellow]
         obs = jnp.concatenate([jnp.ravel(p).astype(jnp.float32) for p in parts])
-        return jnp.maximum(obs, 0.0)
+        return jnp.clip(obs, 0.0, OBS_HIGH)
 
     def plan_action(self, state, params: GridParams):
         """(M,) the baseline's action (+1 switch, -1 hold): the actuated plan ``params.plan``
