@@ -7,7 +7,6 @@ from collections.abc import Callable
 
 from trafjax.envs.base import Env
 from trafjax.envs.bottleneck import BottleneckImitationEnv
-from trafjax.envs.grid import Grid1Env, GridEnv
 from trafjax.envs.flow_bottleneck import (
     FlowBottleneck1Env,
     FlowBottleneck2Env,
@@ -46,8 +45,6 @@ REGISTRY: dict[str, Callable[..., Env]] = {
     "platoon-imitation-v0": PlatoonImitationEnv,
     "bottleneck-imitation-v0": BottleneckImitationEnv,
     "i210-imitation-v0": I210ImitationEnv,
-    "grid0-v0": GridEnv,
-    "grid1-v0": Grid1Env,
     "merge0-v0": MergeEnv,
     "merge1-v0": Merge1Env,
     "merge2-v0": Merge2Env,
