@@ -21,8 +21,9 @@ import jax
 
 from trafjax.envs import make
 from trafjax.envs.base import AutoReset, Vmap
+from trafjax.envs.traffic import HasScenario
 
-DEFAULT_ENVS = "figureeight0-v0,figureeight1-v0,figureeight2-v0"
+DEFAULT_ENVS = "figureeight0-v0,figureeight1-v0,figureeight2-v0,grid0-v0,grid1-v0"
 
 
 def rollout_fn(env, params, batch: int, steps: int):
@@ -59,7 +60,9 @@ def measure(name: str, batch: int, steps: int, repeats: int) -> dict:
         jax.block_until_ready(run(jax.random.PRNGKey(i + 1)))
         best = min(best, time.perf_counter() - t0)
     env_steps = batch * steps
-    slots = env.unwrapped.scenario.num_slots
+    unwrapped = env.unwrapped  # the grid has no single scenario: its lines x slots
+    slots = (unwrapped.scenario.num_slots if isinstance(unwrapped, HasScenario)
+             else unwrapped.num_slots)
     return {"env": name, "batch": batch, "steps": steps, "compile_s": compile_s - best,
             "run_s": best, "env_steps_per_s": env_steps / best,
             "vehicle_steps_per_s": env_steps * slots / best, "device": jax.devices()[0].platform}

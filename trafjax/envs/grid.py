@@ -94,6 +94,11 @@ class GridEnv(Env):
             scenario.check_params(gn.line_params(params.sim, params.geometry, float(length)))
 
     @property
+    def num_slots(self) -> int:
+        """Vehicle slots over all lines."""
+        return self.network.num_lines * self.slots_per_line
+
+    @property
     def num_lights(self) -> int:
         return self.rows * self.cols
 
