@@ -23,7 +23,8 @@ from trafjax.envs import make
 from trafjax.envs.base import AutoReset, Vmap
 from trafjax.envs.traffic import HasScenario
 
-DEFAULT_ENVS = "figureeight0-v0,figureeight1-v0,figureeight2-v0,grid0-v0,grid1-v0"
+DEFAULT_ENVS = ("figureeight0-v0,figureeight1-v0,figureeight2-v0,grid0-v0,grid1-v0,merge0-v0,"
+                "bottleneck0-v0")
 
 
 def rollout_fn(env, params, batch: int, steps: int):
