@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from trafjax.sim.scenarios import Scenario, check_ring_fits, ring
+from trafjax.sim.scenarios import VEHICLE_LENGTH, Scenario, check_ring_fits, ring
 from trafjax.sim.state import TrafficState
 from trafjax.sim.step import Frame, SimParams, update_leaders
 from trafjax.validation import (
@@ -181,8 +181,10 @@ class CrossingLoop:
             raise fail("crossing.window_gap", c.window_gap,
                        f">= 2.5 v_max dt + 3 dt^2 = {need:.3g} m (speed limit {v_max:g} m/s)")
         check_ring_fits(self.num_slots, length, "road.length")
-        start = jax.jit(self.init)(params)
-        if bool(jnp.any(inside(c, c.minor, start, length) | inside(c, c.major, start, length))):
+        n = self.num_slots
+        start = (np.arange(n) * length / n + float(c.minor) + 0.5 * length / n) % length  # init
+        past = [(start - (float(x) - 0.5 * float(c.width))) % length for x in (c.minor, c.major)]
+        if any(np.any(d < float(c.width) + VEHICLE_LENGTH) for d in past):
             raise ValidationError(f"{self.num_slots} evenly spaced vehicles start inside the "
                                   "crossing; use another number of vehicles")
 
@@ -226,7 +228,7 @@ def figure_eight(num_vehicles: int = 14, num_av: int = 0, radius: float = 30.0, 
     to ``Simulator`` (``av_controller``, ...)."""
     scenario, sim = ring(num_vehicles, num_av, float(figure_eight_length(radius)), dt=dt,
                          noise=noise, human=human, **sim_options)
-    sim = sim.replace(road=sim.road.replace(limit_speeds=jnp.full(1, speed_limit)))
+    sim = sim.replace(road=sim.road.replace(limit_speeds=np.full(1, speed_limit, np.float32)))
     loop = CrossingLoop(scenario)
     params = with_radius(CrossingLoopParams(sim=sim), radius)
     loop.check_params(params)
