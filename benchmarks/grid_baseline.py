@@ -13,7 +13,8 @@ Plans (``trafjax.sim.lights.PlanParams``; yellow from ``LightParams``):
 - ``actuated``: Flow's baseline program (green 8-45 s, gap-out after 3 s without a vehicle),
   with the env's 3 s yellow;
 - ``actuated_y6``: the same with Flow's baseline 6 s yellow;
-- ``fixed31``: fixed time, 31 s green, 3 s yellow (the program's nominal durations).
+- ``fixed31``: fixed time, 31 s green, 3 s yellow (the program's nominal durations);
+- ``never``: no light ever switches (the columns wait all episode), a floor for comparison.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ PLANS = {
     "actuated": dict(plan=dict(min_green=8.0, max_green=45.0), yellow=3.0),
     "actuated_y6": dict(plan=dict(min_green=8.0, max_green=45.0), yellow=6.0),
     "fixed31": dict(plan=dict(min_green=31.0, max_green=31.0), yellow=3.0),
+    "never": dict(plan=dict(min_green=600.0, max_green=600.0), yellow=3.0),
 }
 
 
