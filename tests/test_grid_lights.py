@@ -77,10 +77,11 @@ def test_tables_of_grid0():
 # ------------------------------------------------------------------ invariants under jit
 
 
-@pytest.fixture(scope="module")
-def random_rollout():
-    """grid0 for STEPS steps, each light switching with probability 0.3 per step."""
-    net, sim = gn.GridNetwork(3, 3, 32), gn.default_sim_params()
+@pytest.fixture(scope="module", params=[(3, 3), (2, 4)], ids=["grid0", "2x4"])
+def random_rollout(request):
+    """grid0 (and a 2 x 4 grid, whose row and column lines differ in length and padding) for
+    STEPS steps, each light switching with probability 0.3 per step."""
+    net, sim = gn.GridNetwork(*request.param, 32), gn.default_sim_params()
     geo, lp = gn.GridGeometry(), lights.LightParams()
 
     @jax.jit
