@@ -37,6 +37,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
+from trafjax.envs.merge import desired_velocity_reward  # eq. 3.3, shared with the merge
 from trafjax.sim import metrics
 from trafjax.sim.crossing import (
     CrossingLoop,
@@ -59,16 +60,6 @@ from trafjax.validation import (
     fail,
     validate,
 )
-
-
-def desired_velocity_reward(speed, active, v_des) -> jnp.ndarray:
-    """Flow's desired-velocity reward (thesis eq. 3.3) of speeds ``speed`` (N,) m/s over the
-    ``active`` (N,) vehicles: max(||v_des 1|| - ||v - v_des||, 0) / ||v_des 1||, in [0, 1]
-    (1 when every vehicle drives at ``v_des``); 0 with no vehicle."""
-    n = jnp.sum(active)
-    best = v_des * jnp.sqrt(n)
-    cost = jnp.sqrt(jnp.sum(jnp.where(active, (speed - v_des) ** 2, 0.0)))
-    return jnp.where(n > 0, jnp.maximum(best - cost, 0.0) / jnp.maximum(best, 1e-6), 0.0)
 
 
 @struct.dataclass
