@@ -14,7 +14,10 @@ Plans (``trafjax.sim.lights.PlanParams``; yellow from ``LightParams``):
   with the env's 3 s yellow;
 - ``actuated_y6``: the same with Flow's baseline 6 s yellow;
 - ``fixed31``: fixed time, 31 s green, 3 s yellow (the program's nominal durations);
-- ``never``: no light ever switches (the columns wait all episode), a floor for comparison.
+- ``never``: no light ever switches (the columns wait all episode), a floor for comparison;
+- ``checker10``: fixed time, 10 s green, 3 s yellow, neighbouring lights half a cycle apart
+  (a checkerboard of start phases): the 26 s cycle is about twice the 10 s drive between
+  lights, a green wave in all four directions. Not a Flow plan: what coordination is worth.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import argparse
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from trafjax.envs import make
@@ -32,14 +36,25 @@ PLANS = {
     "actuated_y6": dict(plan=dict(min_green=8.0, max_green=45.0), yellow=6.0),
     "fixed31": dict(plan=dict(min_green=31.0, max_green=31.0), yellow=3.0),
     "never": dict(plan=dict(min_green=600.0, max_green=600.0), yellow=3.0),
+    "checker10": dict(plan=dict(min_green=10.0, max_green=10.0), yellow=3.0, checker=True),
 }
 
 
-def returns_fn(env, episodes: int):
-    """Jitted (params, key) -> (reward return, delay return), each (episodes,)."""
+def checkerboard(env, on: bool):
+    """(M,) start phases: with ``on``, lights whose row + column is odd start with the columns
+    green (half a cycle apart from their neighbours), else every light starts with the rows."""
+    row, col = np.divmod(np.arange(env.num_lights), env.cols)
+    return jnp.asarray(np.where(on & ((row + col) % 2 == 1), 2, 0), jnp.int32)
 
-    def episode(params, key):
+
+def returns_fn(env, episodes: int):
+    """Jitted (params, start phases (M,), key) -> (reward return, delay return), each
+    (episodes,)."""
+
+    def episode(params, phase, key):
         _, state = env.reset(key, params)
+        grid = state.grid
+        state = state.replace(grid=grid.replace(lights=grid.lights.replace(phase=phase)))
 
         def body(state, k):
             _, state, reward, _, _, info = env.step(k, state, env.plan_action(state, params),
@@ -49,8 +64,8 @@ def returns_fn(env, episodes: int):
         _, (reward, delay) = jax.lax.scan(body, state, jax.random.split(key, env.horizon))
         return reward.sum(), delay.sum()
 
-    return jax.jit(lambda params, key: jax.vmap(episode, (None, 0))(
-        params, jax.random.split(key, episodes)))
+    return jax.jit(lambda params, phase, key: jax.vmap(episode, (None, None, 0))(
+        params, phase, jax.random.split(key, episodes)))
 
 
 def plan_params(params, plan: dict, yellow: float):
@@ -63,15 +78,18 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", default="grid0-v0,grid1-v0")
     p.add_argument("--episodes", type=int, default=40)
+    p.add_argument("--plans", default=",".join(PLANS), help="comma-separated plan names")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     for name in args.envs.split(","):
         env, params = make(name)
         run = returns_fn(env, args.episodes)
-        for plan, spec in PLANS.items():
-            chosen = plan_params(params, **spec)
+        for plan in args.plans.split(","):
+            spec = PLANS[plan]
+            chosen = plan_params(params, spec["plan"], spec["yellow"])
             env.check_params(chosen)
-            reward, delay = (np.asarray(r) for r in run(chosen, jax.random.key(0)))
+            phase = checkerboard(env, spec.get("checker", False))
+            reward, delay = (np.asarray(r) for r in run(chosen, phase, jax.random.key(0)))
             row = {"env": name, "plan": plan, "episodes": args.episodes,
                    "return": float(reward.mean()), "return_std": float(reward.std()),
                    "delay_return": float(delay.mean()), "delay_return_std": float(delay.std())}
