@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from trafjax.sim import controllers, models
+from trafjax.sim import order as position_order
 from trafjax.sim.state import AV, HUMAN, TrafficState
 
 AV_COUNT_SLACK = 1e-3  # vehicles: float32 rounding room in the every-k-th-vehicle AV rule
@@ -120,6 +121,11 @@ def apply_lane_inflow(accel_fn, params, state: TrafficState,
     memory = state.lane_memory
     memory = memory.replace(allowed=put(memory.allowed, ~is_av),
                             last_change=put(memory.last_change, state.time))
+    by_position = state.position_order
+    if by_position is not None:  # the entering vehicles take their places in it
+        key = position_order.position_key(state)[by_position]
+        by_position = position_order.insert(by_position, key, slot.astype(jnp.int32),
+                                            road.lane_start, go)
     return state.replace(
         position=put(state.position, road.lane_start),
         speed=put(state.speed, v_in),
@@ -131,6 +137,7 @@ def apply_lane_inflow(accel_fn, params, state: TrafficState,
         driver=jax.tree.map(put, state.driver, params.human),
         num_inserted=state.num_inserted + jnp.sum(go, dtype=jnp.int32),
         lane_memory=memory,
+        position_order=by_position,
         entry=queue.replace(waiting=queue.waiting - go.astype(jnp.int32),
                             full_steps=queue.full_steps + jnp.any(want & ~go).astype(jnp.int32)),
     )

@@ -225,9 +225,11 @@ def change_lanes(accel_fn, network: Network, params, state: TrafficState) -> Tra
     go = go_left | right_ok
     row = jnp.where(go_left, 2, 0)
     best = jnp.where(go_left, margin[1], margin[0])
-    gap_id = ((state.lane + row - 1) * (n + 1) + jnp.take_along_axis(nb.leader, row[None], 0)[0]
-              + 1)
-    go = go & _wins(gap_id, best, go, network.num_lanes * (n + 1))
+    # the gap is named by its leader (a slot lies in one lane), or by the target lane if none
+    leader = jnp.where(go_left, nb.leader[2], nb.leader[0])
+    target = jnp.clip(state.lane + row - 1, 0, network.num_lanes - 1)
+    gap_id = jnp.where(leader == NO_LEADER, n + target, leader)
+    go = go & _wins(gap_id, best, go, n + network.num_lanes)
     lane = jnp.where(go, state.lane + row - 1, state.lane).astype(state.lane.dtype)
     memory = mem.replace(last_change=jnp.where(go, state.time, mem.last_change),
                          count=mem.count + jnp.sum(go, dtype=jnp.int32))

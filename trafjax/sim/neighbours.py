@@ -1,7 +1,8 @@
 """Leaders and followers of every vehicle in its own lane and the lanes beside it, by one sort.
 
-Multi-lane slots are in no particular order, so each search starts from a sort of the active
-slots by position alone (``position_order``; free slots last). Lanes then only need counting: a
+Multi-lane slots are in no particular order, so each search starts from the active slots in
+order of position alone (``trafjax.sim.order``: kept in the state and repaired each step on
+open roads, a sort elsewhere; free slots last). Lanes then only need counting: a
 running count of each lane's vehicles along that order places every vehicle in (lane, position)
 order (``sort_lanes``, a counting sort: no second sort). In that order a vehicle's leader in its
 own lane is the next entry of the same lane and its follower the previous one (wrapping within
@@ -27,6 +28,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from trafjax.sim import order as position_order
 from trafjax.sim.lanes import lane_end_obstacle
 from trafjax.sim.network import Network, RoadParams
 from trafjax.sim.state import FREE_GAP, NO_LEADER, TrafficState
@@ -66,29 +68,37 @@ class Neighbours:
     follower_speed: jnp.ndarray
 
 
-def position_order(state: TrafficState):
-    """(N,) slots sorted by position (ties: lower slot first), free slots last, and (N,) their
-    sorted positions (free: +inf). Lanes play no part, so it holds across lane changes."""
-    key = jnp.where(state.active, state.position, jnp.inf)
-    return jax.lax.sort((key, jnp.arange(state.num_slots, dtype=jnp.int32)), num_keys=1)[::-1]
+def _at_or_behind(key):
+    """(N,) per entry of sorted keys ``key`` the number of entries whose key is at most its own
+    (N for a free entry, key inf): one past its run of equal keys, which is short (vehicles
+    entering side by side), followed by a ``while_loop`` of one step per tie."""
+    n = key.shape[0]
+    finite = jnp.isfinite(key)
+
+    def tied(u):
+        return (u < n) & (key[jnp.minimum(u, n - 1)] == key) & finite
+
+    u = jax.lax.while_loop(lambda u: jnp.any(tied(u)), lambda u: jnp.where(tied(u), u + 1, u),
+                           jnp.arange(1, n + 1, dtype=jnp.int32))
+    return jnp.where(finite, u, n).astype(jnp.int32)
 
 
 def sort_lanes(num_lanes: int, state: TrafficState) -> SortedLanes:
     """Order the slots by (lane, position), free slots last: the position order
-    (``position_order``) counted per lane (a stable counting sort by lane)."""
+    (``trafjax.sim.order``) counted per lane (a stable counting sort by lane)."""
     n = state.num_slots
-    by_position, key = position_order(state)
+    by_position, key = position_order.of(state)
     lane_p = jnp.where(state.active, state.lane, num_lanes).astype(jnp.int32)[by_position]
     one_hot = (lane_p[:, None] == jnp.arange(num_lanes + 1, dtype=jnp.int32)).astype(jnp.int32)
     behind = jnp.concatenate([jnp.zeros((1, num_lanes + 1), jnp.int32),
                               jnp.cumsum(one_hot, axis=0, dtype=jnp.int32)])
     first = jnp.concatenate([jnp.zeros(1, jnp.int32),
                              jnp.cumsum(behind[n], dtype=jnp.int32)])[: num_lanes + 1]
-    rank_p = first[lane_p] + jnp.take_along_axis(behind[:n], lane_p[:, None], axis=1)[:, 0]
+    # the count of its own lane at or behind it, picked by the one-hot row (no batched gather)
+    rank_p = jnp.sum(one_hot * (first[None, :] + behind[:n]), axis=1, dtype=jnp.int32)
     rank = jnp.zeros(n, jnp.int32).at[by_position].set(rank_p)
     order = jnp.zeros(n, jnp.int32).at[rank_p].set(by_position)
-    upper = jnp.searchsorted(key, jnp.where(state.active, state.position, jnp.inf),
-                             side="right").astype(jnp.int32)
+    upper = jnp.zeros(n, jnp.int32).at[by_position].set(_at_or_behind(key))
     return SortedLanes(order, rank, jnp.where(state.active, state.lane, num_lanes)[order],
                        state.position[order], first, behind, upper)
 

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from trafjax.sim import controllers, models
+from trafjax.sim import order as position_order
 from trafjax.sim.inflow import EntryQueue
 from trafjax.sim.lane_change import LaneChangeParams, LaneMemory
 from trafjax.sim.network import MAX_LENGTH, Network, RoadParams, virtual_leader
@@ -146,6 +147,8 @@ class Scenario:
             lane_memory=memory,
             entry=entry,
         )
+        if num_lanes > 1 and topology == "open":  # kept and repaired from step to step
+            state = state.replace(position_order=position_order.sort(state)[0])
         return update_leaders(self.sim.network, road, state)
 
 

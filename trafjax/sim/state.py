@@ -67,6 +67,9 @@ class TrafficState:
     # change, count); None on single-lane networks
     entry: Any = None  # multi-lane open roads: inflow.EntryQueue (per-lane arrivals waiting to
     # enter, capacity-full steps); None elsewhere
+    position_order: Any = None  # multi-lane open roads: (N,) int32 slots, the active ones by
+    # (position, slot), then the free ones, kept between steps (``trafjax.sim.order``); None
+    # elsewhere (sorted afresh where needed)
 
     @property
     def num_slots(self) -> int:

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from trafjax.sim import controllers, inflow, lane_change, models, neighbours, noise
+from trafjax.sim import controllers, inflow, lane_change, models, neighbours, noise, order
 from trafjax.sim.inflow import inflow_is_av
 from trafjax.sim.network import Network, RoadParams, find_leaders, speed_limit_ahead
 from trafjax.sim.state import AV, HUMAN, TrafficState
@@ -166,8 +166,8 @@ class Simulator:
         state = integrate(state.replace(pi=pi), accel, params.dt)
         av_id = controllers.controller_id(self.av_controller)
         if self.network.topology == "open" and self.network.num_lanes > 1:
-            state = inflow.apply_lane_inflow(self.accel_fn, params,
-                                             apply_outflow(params.road, state), av_id)
+            moved = order.repair(apply_outflow(params.road, state))
+            state = inflow.apply_lane_inflow(self.accel_fn, params, moved, av_id)
         else:
             state = apply_boundaries(self.network, params, state, av_id)
         if self.network.num_lanes > 1 and self.lane_changes:
