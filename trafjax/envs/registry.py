@@ -7,13 +7,13 @@ from collections.abc import Callable
 
 from trafjax.envs.base import Env
 from trafjax.envs.bottleneck import BottleneckImitationEnv
+from trafjax.envs.figure_eight import FigureEight1Env, FigureEight2Env, FigureEightEnv
 from trafjax.envs.flow_bottleneck import (
     FlowBottleneck1Env,
     FlowBottleneck2Env,
     FlowBottleneckEnv,
 )
 from trafjax.envs.grid import Grid1Env, GridEnv
-from trafjax.envs.figure_eight import FigureEight1Env, FigureEight2Env, FigureEightEnv
 from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
 from trafjax.envs.i210 import I210ImitationEnv
 from trafjax.envs.merge import Merge1Env, Merge2Env, MergeEnv
