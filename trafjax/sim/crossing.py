@@ -21,8 +21,10 @@ area), added by ``yield_view`` to the gap and leader speed the drivers see befor
 
 A vehicle already inside is never held, so no deadlock between the two rules. The human and AV
 failsafes (``models.safe_velocity``) make a stop line that appears at a gap g >= v dt / 2 hold
-exactly; ``window_gap`` >= 2.5 v dt + a dt^2 (checked against the speed limit) then guarantees
-that no two vehicles are ever inside the two passages at once (see ``tests/test_figure_eight.py``).
+exactly; ``window_gap`` >= 2.5 v dt + a dt^2 with a = 3 m/s^2 (``check_params`` takes v = the
+speed limit) then guarantees that no two vehicles are ever inside the two passages at once (see
+``tests/test_figure_eight.py``), as long as no vehicle is faster than that v: the humans are
+capped by the limit, AVs are not (an AV far above the limit could outrun the window).
 
 Figure-eight geometry (Flow's ``Figure8Network``, thesis Ch. 3.3): two 270-degree arcs of radius
 r joined by two straight lines that cross at right angles at the centre; from the crossing point
