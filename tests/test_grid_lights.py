@@ -10,8 +10,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from trafjax.envs import make
-from trafjax.envs.grid import desired_velocity
 from trafjax.envs.gym import GymnasiumEnv
+from trafjax.envs.merge import desired_velocity_reward
 from trafjax.sim import grid_network as gn
 from trafjax.sim import lights
 from trafjax.validation import ValidationError
@@ -56,9 +56,16 @@ def test_actuated_plan():
 def test_desired_velocity_reward_by_hand():
     speed, present = jnp.array([30.0, 40.0, 7.0]), jnp.array([True, True, False])
     best, cost = 50.0 * np.sqrt(2.0), np.sqrt(20.0**2 + 10.0**2)
-    assert float(desired_velocity(speed, present, 50.0)) == pytest.approx((best - cost) / best)
-    assert float(desired_velocity(jnp.zeros(3), present, 50.0)) == 0.0  # max(., 0)
-    assert float(desired_velocity(speed, jnp.zeros(3, bool), 50.0)) == 0.0
+    assert float(desired_velocity_reward(speed, present, 50.0)) == pytest.approx(
+        (best - cost) / best)
+    assert float(desired_velocity_reward(jnp.zeros(3), present, 50.0)) == 0.0  # max(., 0)
+    assert float(desired_velocity_reward(speed, jnp.zeros(3, bool), 50.0)) == 0.0
+    # the grid's (lines, slots) arrays: the same number as the flat vehicles
+    grid = desired_velocity_reward(jnp.stack([speed, speed[::-1]]),
+                                   jnp.stack([present, present[::-1]]), 50.0)
+    flat = desired_velocity_reward(jnp.concatenate([speed, speed]),
+                                   jnp.concatenate([present, present]), 50.0)
+    assert float(grid) == pytest.approx(float(flat))
 
 
 def test_tables_of_grid0():

@@ -30,6 +30,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
+from trafjax.envs.merge import desired_velocity_reward  # thesis eq. 3.3, one home
 from trafjax.sim import grid_network as gn
 from trafjax.sim import lights as signals
 from trafjax.sim.scenarios import VEHICLE_LENGTH
@@ -174,7 +175,7 @@ class GridEnv(Env):
         terminated = jnp.any(traffic.collided) | jnp.any(traffic.invalid)
         v, present = traffic.speed, traffic.active
         n = jnp.sum(present)
-        reward = desired_velocity(v, present, params.target_velocity)
+        reward = desired_velocity_reward(v, present, params.target_velocity)  # over (P, N)
         mean_speed = jnp.sum(jnp.where(present, v, 0.0)) / jnp.maximum(n, 1)
         obs, reward = invalid_outcome(jnp.any(traffic.invalid), self.observe(params, grid),
                                       jnp.where(terminated, 0.0, reward))
@@ -190,15 +191,6 @@ class GridEnv(Env):
         }
         truncated = (t >= self.horizon) & ~terminated
         return obs, GridEnvState(grid, t), reward, terminated, truncated, info
-
-
-def desired_velocity(speed, present, v_des):
-    """Flow's ``desired_velocity`` reward: max(||v_des 1|| - ||v - v_des||, 0) / ||v_des 1|| over
-    the ``present`` vehicles (0 when there are none). ``speed``, ``present``: any shape."""
-    n = jnp.sum(present)
-    best = v_des * jnp.sqrt(n.astype(jnp.float32))
-    cost = jnp.sqrt(jnp.sum(jnp.where(present, (speed - v_des) ** 2, 0.0)))
-    return jnp.where(n > 0, jnp.maximum(best - cost, 0.0) / jnp.maximum(best, 1e-6), 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
