@@ -2,7 +2,7 @@
 
     python benchmarks/i210_table.py [--run runs/dagger_i210 ...] [--pairs 2100:5,2300:7]
                                     [--seeds 1] [--penetration 0.05] [--small] [--json FILE]
-                                    [--figures DIR]
+                                    [--figures DIR] [--human-a A] [--lc-threshold X]
 
 For each controller (``human``: every AV drives as a human; ``expert``: FollowerStopper with gap
 recovery and the downstream U; each ``--run`` folder: every training seed's policy) and each
@@ -14,6 +14,9 @@ throughput about -2%). The env is a run's own (its road and options) or, without
 default one (``--small``: a 2-lane 600 m road, for trying the script). ``--penetration`` sets the
 AV share of the inflow (Fig. 5.5) without recompiling. ``--figures DIR``: per-lane time-space
 diagrams (Fig. 5.1 / 5.3) of one episode of each controller at the first pair, the AVs in black.
+``--human-a`` (the humans' IDM maximum acceleration, m/s^2) and ``--lc-threshold`` (MOBIL's
+acceleration threshold, m/s^2: lower means more frequent lane changes) vary the human drivers
+for the lower half of Fig. 5.5.
 """
 
 from __future__ import annotations
@@ -58,6 +61,16 @@ def at_pair(params, inflow, downstream, penetration):
     road = params.sim.road.replace(inflow_av_fraction=penetration)
     return params.replace(inflow_min=inflow, inflow_max=inflow, downstream_min=downstream,
                           downstream_max=downstream, sim=params.sim.replace(road=road))
+
+
+def with_drivers(params, human_a: float | None, lc_threshold: float | None):
+    """``params`` with the humans' IDM ``a`` and MOBIL threshold replaced where given."""
+    sim = params.sim
+    if human_a is not None:
+        sim = sim.replace(human=sim.human.replace(a=human_a))
+    if lc_threshold is not None:
+        sim = sim.replace(lane_change=sim.lane_change.replace(threshold=lc_threshold))
+    return params.replace(sim=sim)
 
 
 def controller_rows(env, params, label, policies, pairs, seeds, penetration) -> list[dict]:
@@ -111,12 +124,12 @@ def timespace(env, params, policy, path: Path, title: str, every: int = 2) -> No
 
 
 def table(runs: list[str], pairs, seeds: int, penetration: float, small: bool,
-          figures: Path | None = None) -> list[dict]:
+          figures: Path | None = None, drivers: tuple = (None, None)) -> list[dict]:
     from trafjax import runner  # benchmarks may load runs
 
     loaded = [(r, runner.load_run(r, prepare=False)) for r in runs]  # warm-ups per pair
     base = loaded[0][1].env if loaded else I210ImitationEnv(**(SMALL if small else {}))
-    params = loaded[0][1].env_params if loaded else base.default_params()
+    params = with_drivers(loaded[0][1].env_params if loaded else base.default_params(), *drivers)
     q, d = pairs[0]
     rows = []
     for label in ("human", "expert"):
@@ -128,11 +141,12 @@ def table(runs: list[str], pairs, seeds: int, penetration: float, small: bool,
     for folder, run in loaded:
         env = dataclasses.replace(run.env, controller="policy")
         states = runner.restore_final_states(run, folder)
-        rows += controller_rows(env, run.env_params, folder, (run.trainer.policy, states),
+        run_params = with_drivers(run.env_params, *drivers)
+        rows += controller_rows(env, run_params, folder, (run.trainer.policy, states),
                                 pairs, seeds, penetration)
         if figures is not None:
             first = jax.tree.map(lambda x: x[0], states)
-            timespace(env, at_pair(run.env_params, q, d, penetration), run.trainer.policy(first),
+            timespace(env, at_pair(run_params, q, d, penetration), run.trainer.policy(first),
                       figures / f"i210_{Path(folder).name}.png",
                       f"{Path(folder).name}, {q:.0f} veh/h/lane, {d:.0f} m/s")
     return rows
@@ -174,12 +188,15 @@ def main() -> None:
     p.add_argument("--small", action="store_true", help="without --run: the small road")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--figures", type=Path, default=None, help="folder for time-space diagrams")
+    p.add_argument("--human-a", type=float, default=None, help="humans' IDM a (m/s^2)")
+    p.add_argument("--lc-threshold", type=float, default=None, help="MOBIL threshold (m/s^2)")
     args = p.parse_args()
     compile_cache.enable()
     start = time.perf_counter()
     if args.figures is not None:
         args.figures.mkdir(parents=True, exist_ok=True)
-    rows = table(args.run, args.pairs, args.seeds, args.penetration, args.small, args.figures)
+    rows = table(args.run, args.pairs, args.seeds, args.penetration, args.small, args.figures,
+                 (args.human_a, args.lc_threshold))
     print_rows(rows)
     print(f"wall time {time.perf_counter() - start:.0f} s (compile included)")
     if args.json is not None:
