@@ -1,11 +1,13 @@
 """The position order kept between steps on multi-lane open roads (``trafjax.sim.order``):
 repairs and insertions against NumPy's lexsort, the kept order's steps bit for bit equal to
-sorting afresh, and no sort left in the compiled step."""
+sorting afresh, no sort left in the compiled step, and a checkpoint saved before the field
+existed still restores."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from trafjax.checkpoint import Checkpointer
 from trafjax.sim import highways, order
 
 
@@ -84,3 +86,18 @@ def test_kept_order_steps_equal_sorting_afresh_and_compile_no_sort():
     text = jax.jit(lambda s, k: scenario.sim.step(params, s, k)).lower(
         kept, jax.random.PRNGKey(1)).compile().as_text()
     assert " sort(" not in text
+
+
+def test_a_checkpoint_saved_before_the_kept_order_restores(tmp_path):
+    scenario, params = highways.merge(num_slots=40)
+    state = scenario.init(params)
+    older = state.replace(position_order=None)  # as the code before the field saved it
+    ckpt = Checkpointer(tmp_path)
+    try:
+        ckpt.save(1, {"traffic": older})
+        got = ckpt.restore({"traffic": state})["traffic"]
+    finally:
+        ckpt.close()
+    np.testing.assert_array_equal(np.asarray(got.position), np.asarray(state.position))
+    np.testing.assert_array_equal(np.asarray(got.position_order),
+                                  np.asarray(state.position_order))  # the template's

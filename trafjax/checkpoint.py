@@ -12,7 +12,8 @@ A state that gained a field after a run was saved (``TrafficState.entry``: None 
 but multi-lane open roads) no longer matches the saved tree's structure. ``restore`` then reads
 the template's arrays by their field names from the saved tree (``restore_by_name``): fields the
 template leaves at None need not be on disk; a field the template needs and the step lacks, or
-a shape or dtype kind that changed, is still refused.
+a shape or dtype kind that changed, is still refused, except the ``REBUILT_FIELDS``, which
+the code rebuilds from the rest of the state: they take the template's value.
 
 The rest of a run folder (what a fresh run may go into, ``metrics.csv``) is
 ``trafjax.runfolder``.
@@ -119,16 +120,35 @@ def _child(node, key):
     return node[key.key]  # DictKey, FlattenedIndexKey
 
 
-def restore_by_name(abstract, saved):
+REBUILT_FIELDS = frozenset({"position_order"})
+"""State fields that need not be on disk: ``TrafficState.position_order`` (multi-lane open
+roads) is any permutation of the slots, sorted again exactly by the next step
+(``trafjax.sim.order``), so a step saved before it existed takes the template's."""
+
+
+def _rebuilt(path) -> bool:
+    return any(isinstance(k, jax.tree_util.GetAttrKey) and k.name in REBUILT_FIELDS
+               for k in path)
+
+
+def restore_by_name(abstract, saved, template=None):
     """``abstract``'s structure (shape-dtype leaves) filled from ``saved`` (a step restored
     without a template) by each leaf's path of field names, keys and indices. Entries of ``saved``
-    that ``abstract`` lacks are ignored. ``KeyError`` / ``IndexError``: a leaf missing from the
-    step; ``ValueError``: a shape that changed."""
+    that ``abstract`` lacks are ignored; a ``REBUILT_FIELDS`` leaf that ``saved`` lacks comes
+    from ``template`` (``abstract``'s structure, values). ``KeyError`` / ``IndexError``: a leaf
+    missing from the step; ``ValueError``: a shape that changed."""
+    values = {} if template is None else {
+        jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(template)[0]}
 
     def fill(path, leaf):
         node = saved
-        for key in path:
-            node = _child(node, key)
+        try:
+            for key in path:
+                node = _child(node, key)
+        except (KeyError, IndexError):
+            if not (_rebuilt(path) and jax.tree_util.keystr(path) in values):
+                raise
+            node = values[jax.tree_util.keystr(path)]
         value = np.asarray(node)
         if not isinstance(leaf, jax.ShapeDtypeStruct):  # a Python number (the chunk, wall_s)
             return type(leaf)(value)
@@ -192,7 +212,7 @@ class Checkpointer:
         except Exception as err:  # orbax's errors are many and multi-line: one line here
             try:
                 saved = self.manager.restore(step, args=ocp.args.StandardRestore())
-                restored = restore_by_name(abstract, saved)
+                restored = restore_by_name(abstract, saved, _placeholders(template))
             except (KeyError, IndexError, TypeError, ValueError) as by_name:
                 raise CheckpointError(
                     f"checkpoint {step} in {self.path} cannot be restored into this run's "
