@@ -217,7 +217,10 @@ class Checkpointer:
                 raise CheckpointError(
                     f"checkpoint {step} in {self.path} cannot be restored into this run's "
                     f"state: {one_line(err)} (by field name: {one_line(by_name)})") from None
-        return jax.tree.map(lambda t, r: t if _is_empty(t) else r, template, restored)
+        # a rebuilt field that the step lacks comes back as None from orbax: the template's
+        return jax.tree_util.tree_map_with_path(
+            lambda p, t, r: t if _is_empty(t) or (r is None and _rebuilt(p)) else r,
+            template, restored)
 
     def close(self) -> None:
         self.manager.close()
