@@ -145,17 +145,39 @@ def test_merge_truncates_at_horizon_and_conserves(merge_rollout):
     assert int(jnp.sum(final.traffic.collided)) == 0
 
 
-def test_merge_human_controller_ignores_the_action():
-    env, params = make("merge0-v0", controller="human", **MERGE_SHORT)
-    _, state = env.reset(jax.random.PRNGKey(1), params)
-    traffic, _ = env.control(params, state, jnp.full(env.max_av, -1.5))
+def test_merge_human_controller_ignores_the_action(merge_rollout):
+    _, params, (_, _, (_, (_, states, _, _, _, info))) = merge_rollout
+    t = int(jnp.argmax(jnp.sum(info["av_mask"], axis=1)))  # a step with AVs in rows
+    final = jax.tree.map(lambda x: x[t], states)
+    env, _ = make("merge0-v0", controller="human", **MERGE_SHORT)
+    final = final.replace(traffic=final.traffic.replace(
+        controller=jnp.zeros_like(final.traffic.controller)))
+    traffic, _ = env.control(params, final, jnp.full(env.max_av, -1.5))
     assert not bool(jnp.any(traffic.controller == EXTERNAL))
-    assert bool(jnp.any(env.agent_mask(state, params)))  # rows are still observed
+    assert bool(jnp.any(env.agent_mask(final, params)))  # rows are still observed
 
 
-def test_bottleneck_action_moves_av_max_speed():
+@pytest.fixture(scope="module")
+def bottleneck_rollout():
+    """bottleneck0 (zero action) over a 12-step episode after 160 warm-up steps, under
+    ``EpisodeStats``: (env, params, reset state, per-step outputs)."""
     env, params = make("bottleneck0-v0", **BOTTLENECK_SHORT)
-    _, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
+    stats = EpisodeStats(env)
+
+    def run(key):
+        obs, state = stats.reset(key, params)
+
+        def body(s, k):
+            o, s, r, te, tr, info = stats.step(k, s, jnp.zeros(env.action_shape), params)
+            return s, (o, r, tr, info["exits"], s.env_state.exits, s.env_state.sim_steps)
+
+        return state.env_state, jax.lax.scan(body, state, jax.random.split(key, env.horizon))[1]
+
+    return env, params, *jax.jit(run)(jax.random.PRNGKey(3))
+
+
+def test_bottleneck_action_moves_av_max_speed(bottleneck_rollout):
+    env, params, state, _ = bottleneck_rollout
     s = state.traffic
     half = s.active & (jnp.arange(s.num_slots) % 2 == 0)  # every other vehicle an AV
     s = s.replace(driver=s.driver.replace(v0=jnp.full(s.num_slots, 20.0)),
@@ -173,20 +195,8 @@ def test_bottleneck_action_moves_av_max_speed():
     np.testing.assert_allclose(v0[~av], 20.0)  # humans untouched
 
 
-def test_bottleneck_episode_reward_is_normalised_outflow():
-    env, params = make("bottleneck0-v0", **BOTTLENECK_SHORT)
-    stats = EpisodeStats(env)
-
-    def run(key):
-        obs, state = stats.reset(key, params)
-
-        def body(s, k):
-            o, s, r, te, tr, info = stats.step(k, s, jnp.zeros(env.action_shape), params)
-            return s, (o, r, tr, info["exits"], s.env_state.exits, s.env_state.sim_steps)
-
-        return jax.lax.scan(body, state, jax.random.split(key, env.horizon))
-
-    _, (obs, reward, trunc, exits, buffers, steps) = jax.jit(run)(jax.random.PRNGKey(3))
+def test_bottleneck_episode_reward_is_normalised_outflow(bottleneck_rollout):
+    env, _, _, (obs, reward, trunc, exits, buffers, steps) = bottleneck_rollout
     assert bool(trunc[-1]) and not bool(jnp.any(trunc[:-1]))
     assert bool(jnp.all(obs >= 0)) and obs.shape == (env.horizon, 141)
     for t in range(env.horizon):
