@@ -155,7 +155,7 @@ def policy_timespace(env, params, policy, path, length: int = 260, title: str = 
     roads (no ``length_min`` in their params) ignore it."""
     if warmup_steps is not None:
         env = dataclasses.replace(env, warmup_steps=warmup_steps)
-    ring_road = hasattr(params, "length_min")
+    ring_road = is_ring_task(params)
     if ring_road:
         params = params.replace(length_min=length, length_max=length)
         title = f"{title} (L = {length} m)".strip()
