@@ -29,6 +29,17 @@ def test_load_and_override(tiny):
     assert exp.config.policy_hidden == (16, 16)
 
 
+def test_dotted_env_params_reach_nested_structs(tiny):
+    """``env_params.sim.noise=0.05`` sets ``params.sim.noise``; an unknown nested field is a
+    one-line error naming the struct."""
+    run = runner.build(experiments.load(str(tiny), ["env_params.sim.noise=0.05",
+                                                    "env_params.reward_accel=2.0"]))
+    assert run.env_params.sim.noise == pytest.approx(0.05)
+    assert run.env_params.reward_accel == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="SimParams has no field 'nope'"):
+        runner.build(experiments.load(str(tiny), ["env_params.sim.nope=1"]))
+
+
 @pytest.mark.parametrize("override, message", [
     ("learning_rate=1e-3", "unknown key"), ("lr=fast", "expected float"),
     ("num_envs=2.5", "expected int"), ("lr", "key=value"),

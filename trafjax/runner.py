@@ -107,6 +107,25 @@ def check_seed(seed) -> None:
                               "(a PRNG key holds 32 bits)")
 
 
+def with_overrides(params, overrides: dict):
+    """``params`` with every ``{"field": value}`` of ``overrides`` set; a dotted key
+    (``"obs.follower_stopper.c"``) reaches a field of a nested params struct."""
+    for key, value in overrides.items():
+        params = replace_path(params, key.split("."), value)
+    return params
+
+
+def replace_path(struct_value, path: list[str], value):
+    """``struct_value`` with the field at ``path`` (names of nested dataclass fields) set."""
+    head, rest = path[0], path[1:]
+    names = ({f.name for f in dataclasses.fields(struct_value)}
+             if dataclasses.is_dataclass(struct_value) else set())
+    if head not in names:
+        raise ValueError(f"{type(struct_value).__name__} has no field {head!r}")
+    inner = replace_path(getattr(struct_value, head), rest, value) if rest else value
+    return struct_value.replace(**{head: inner})
+
+
 def build(experiment: Experiment, seed: int = 0, prepare: bool = True) -> Run:
     """The env, env params and trainer of ``experiment``: every config check happens here,
     before anything is compiled or written. ``prepare``: run the env's one-off
@@ -115,7 +134,7 @@ def build(experiment: Experiment, seed: int = 0, prepare: bool = True) -> Run:
     env, env_params = make(experiment.env, **experiment.env_options)
     if experiment.env_params:
         try:
-            env_params = env_params.replace(**experiment.env_params)
+            env_params = with_overrides(env_params, experiment.env_params)
         except (TypeError, ValueError) as err:
             raise ValueError(f"bad env_params {experiment.env_params}: {err}") from None
         env.check_params(env_params)
