@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 
 import trafjax  # noqa: F401  (registers the gymnasium envs)
 from trafjax.envs import make
-from trafjax.envs.merge import desired_velocity_reward
+from trafjax.envs.rewards import desired_velocity_reward
 from trafjax.sim import crossing as cr
 from trafjax.sim.step import update_leaders
 from trafjax.validation import ValidationError

@@ -14,7 +14,8 @@ from trafjax.envs import make
 from trafjax.envs.base import EpisodeStats
 from trafjax.envs.flow_bottleneck import lane_segment_index, lane_segments, outflow_rate
 from trafjax.envs.gym import GymnasiumEnv
-from trafjax.envs.merge import desired_velocity_reward, headway_penalty
+from trafjax.envs.merge import headway_penalty
+from trafjax.envs.rewards import desired_velocity_reward
 from trafjax.envs.traffic import HasHorizon, HasScenario, count_window, fixed_horizon, refill_rows
 from trafjax.sim.controllers import EXTERNAL
 from trafjax.sim.state import AV

@@ -11,7 +11,7 @@ from gymnasium.utils.env_checker import check_env
 
 from trafjax.envs import make
 from trafjax.envs.gym import GymnasiumEnv
-from trafjax.envs.merge import desired_velocity_reward
+from trafjax.envs.rewards import desired_velocity_reward
 from trafjax.sim import grid_network as gn
 from trafjax.sim import lights
 from trafjax.validation import ValidationError

@@ -37,7 +37,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
-from trafjax.envs.merge import desired_velocity_reward  # eq. 3.3, shared with the merge
+from trafjax.envs.rewards import desired_velocity_reward
 from trafjax.sim import metrics
 from trafjax.sim.crossing import (
     CrossingLoop,

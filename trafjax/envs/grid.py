@@ -30,7 +30,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
-from trafjax.envs.merge import desired_velocity_reward  # thesis eq. 3.3, one home
+from trafjax.envs.rewards import desired_velocity_reward
 from trafjax.sim import grid_network as gn
 from trafjax.sim import lights as signals
 from trafjax.sim.scenarios import VEHICLE_LENGTH

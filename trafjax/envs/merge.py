@@ -30,6 +30,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.envs.base import Box
+from trafjax.envs.rewards import desired_velocity_reward
 from trafjax.envs.traffic import Controller, TrafficEnv, TrafficEnvState
 from trafjax.sim import controllers, highways
 from trafjax.sim.state import AV, HUMAN, NO_LEADER, TrafficState
@@ -57,15 +58,6 @@ class MergeParams(Validated):
     headway_weight: float = checked(0.1, NON_NEGATIVE)  # per second of headway deficit / h_min
     obs_speed_scale: float = checked(30.0, POSITIVE, "m/s")
     obs_length_scale: float = checked(700.0, POSITIVE, "m")
-
-
-def desired_velocity_reward(speed, active, v_des) -> jnp.ndarray:
-    """Flow's desired-velocity reward (thesis eq. 3.3): max(||v_des 1|| - ||v - v_des||, 0) /
-    ||v_des 1|| over the ``active`` (N,) vehicles' ``speed`` (N,) m/s; 0 with no vehicle."""
-    k = jnp.sum(active)
-    best = v_des * jnp.sqrt(k)
-    miss = jnp.sqrt(jnp.sum(jnp.where(active, (speed - v_des) ** 2, 0.0)))
-    return jnp.where(k > 0, jnp.maximum(best - miss, 0.0) / jnp.maximum(best, 1e-6), 0.0)
 
 
 def headway_penalty(gap, speed, has_leader, h_min) -> jnp.ndarray:
