@@ -47,7 +47,7 @@ from trafjax.envs.imitation import (
     front_rows,
     refreshed,
 )
-from trafjax.sim.bottleneck import step_controlled
+from trafjax.sim import controllers
 from trafjax.sim.highways import i210
 from trafjax.sim.scenarios import Scenario
 from trafjax.sim.segment_speeds import simulated_segment_speeds
@@ -181,8 +181,8 @@ class I210ImitationEnv(AccelerationImitationEnv):
         sim, none = self.episode_sim(params, drawn), jnp.zeros(self.num_slots, bool)
 
         def warm(traffic, k):
-            return step_controlled(self.scenario.sim, sim, traffic, k,
-                                   jnp.zeros(self.num_slots), none), None
+            return controllers.step_controlled(self.scenario.sim, sim, traffic, k,
+                                               jnp.zeros(self.num_slots), none), None
 
         traffic, _ = jax.lax.scan(warm, self.scenario.init(sim),
                                   jax.random.split(key, self.warmup_steps))
@@ -237,8 +237,9 @@ class I210ImitationEnv(AccelerationImitationEnv):
                          params.segment_refresh, params.sim.dt)
 
     def advance(self, key, state, av_accel, controlled, params):
-        return step_controlled(self.scenario.sim, self.episode_sim(params, state.drawn),
-                               state.traffic, key, av_accel, controlled)
+        return controllers.step_controlled(self.scenario.sim,
+                                           self.episode_sim(params, state.drawn), state.traffic,
+                                           key, av_accel, controlled)
 
     def zone(self, traffic, params):
         return traffic.active

@@ -27,7 +27,7 @@ from trafjax.envs.imitation import (
     ObservationParams,
     check_literals,
 )
-from trafjax.sim.bottleneck import step_controlled
+from trafjax.sim import controllers
 from trafjax.sim.scenarios import Scenario, load_i24_trajectory, platoon
 from trafjax.sim.segment_speeds import load_i24_segment_speeds, profile_at
 from trafjax.sim.state import AV, HUMAN
@@ -133,8 +133,8 @@ class PlatoonImitationEnv(ImitationEnv):
         return profile_at(params.segment_times, params.segment_table, state.traffic.time)
 
     def advance(self, key, state, av_accel, controlled, params):
-        return step_controlled(self.scenario.sim, params.sim, state.traffic, key, av_accel,
-                               controlled)
+        return controllers.step_controlled(self.scenario.sim, params.sim, state.traffic, key,
+                                           av_accel, controlled)
 
     def zone(self, traffic, params):
         return traffic.active

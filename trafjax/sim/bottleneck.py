@@ -22,7 +22,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.sim import controllers, models, scenarios
-from trafjax.sim.state import AV, TrafficState
+from trafjax.sim.state import TrafficState
 from trafjax.sim.step import SimParams
 from trafjax.validation import POSITIVE, Range, Validated, checked, fail, validate
 
@@ -81,14 +81,6 @@ def with_bottleneck_headway(params: BottleneckParams, state: TrafficState) -> Tr
     return state.replace(driver=state.driver.replace(T=T.astype(state.driver.T.dtype)))
 
 
-def step_controlled(sim, sim_params: SimParams, state: TrafficState, key, av_accel, controlled):
-    """One step in which only the AV slots in ``controlled`` (N,) bool take ``av_accel``; every
-    other AV drives as a human this step (and stays an AV)."""
-    drive = jnp.where(controlled & (state.kind == AV), controllers.controller_id(sim.av_controller),
-                      controllers.HUMAN_DRIVEN)
-    return sim.step(sim_params, state.replace(controller=drive.astype(jnp.int32)), key, av_accel)
-
-
 def bottleneck_step(scenario, params: BottleneckParams, state: TrafficState, key,
                     av_accel=None, controlled=None) -> TrafficState:
     """One step of the bottleneck; ``controlled`` None: every AV drives as a human."""
@@ -96,7 +88,8 @@ def bottleneck_step(scenario, params: BottleneckParams, state: TrafficState, key
     if controlled is None:
         controlled = jnp.zeros(state.num_slots, bool)
         av_accel = jnp.zeros(state.num_slots)
-    return step_controlled(scenario.sim, params.sim, state, key, av_accel, controlled)
+    return controllers.step_controlled(scenario.sim, params.sim, state, key, av_accel,
+                                       controlled)
 
 
 def warm_up(scenario, params: BottleneckParams, key, steps: int) -> TrafficState:

@@ -22,7 +22,7 @@ from typing import Any, Literal
 import jax.numpy as jnp
 
 from trafjax.sim import models
-from trafjax.sim.state import TrafficState
+from trafjax.sim.state import AV, TrafficState
 
 ControllerName = Literal["human", "external", "follower_stopper", "pi_saturation"]
 CONTROLLERS: tuple[str, ...] = typing.get_args(ControllerName)
@@ -92,3 +92,12 @@ def controlled_accel(names: tuple[str, ...], params: Any, state: TrafficState, e
         accel = models.apply_failsafe(accel, state.speed, state.leader_speed,
                                       state.gap - params.failsafe_gap, params.dt)
     return accel, driven, pi
+
+
+def step_controlled(sim, sim_params, state: TrafficState, key, av_accel, controlled):
+    """One step in which only the AV slots in ``controlled`` (N,) bool take ``av_accel``; every
+    other AV drives as a human this step (and stays an AV). ``sim`` is the ``Simulator``,
+    ``sim_params`` its ``SimParams``, ``av_accel`` (N,) m/s^2."""
+    drive = jnp.where(controlled & (state.kind == AV), controller_id(sim.av_controller),
+                      HUMAN_DRIVEN)
+    return sim.step(sim_params, state.replace(controller=drive.astype(jnp.int32)), key, av_accel)
