@@ -395,9 +395,8 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
         # The controlled AVs take the action; every other vehicle (other AVs included) drives
         # with the human model.
         is_ctrl = jnp.zeros(self.num_slots, bool).at[slots].set(valid)
-        drive = jnp.where(is_ctrl, controllers.controller_id(sim.av_controller),
-                          controllers.HUMAN_DRIVEN).astype(jnp.int32)
-        traffic = sim.step(params.sim, state.traffic.replace(controller=drive), key, av_accel)
+        traffic = controllers.step_controlled(sim, params.sim, state.traffic, key, av_accel,
+                                              is_ctrl)
         frames = _push_frame(state.frames, self.frame(traffic))
         state = state.replace(traffic=traffic, t=state.t + 1, frames=frames)
         info = {
