@@ -30,7 +30,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.envs.base import Box, Env, finite_action
-from trafjax.envs.ring import check_length_range, check_rings_fit, draw_ring_length
+from trafjax.envs.ring import VariableLengthRing, check_length_range
 from trafjax.sim import controllers, metrics
 from trafjax.sim.scenarios import Scenario, open_road, ring
 from trafjax.sim.state import AV, TrafficState
@@ -159,7 +159,7 @@ class RingHRLState:
 
 
 @dataclasses.dataclass(frozen=True)
-class RingHRLEnv(GoalSpeedSpaces, Env):
+class RingHRLEnv(GoalSpeedSpaces, VariableLengthRing, Env):
     """``ring-hrl-v0``: the Ch. 4.9 ring for hierarchical RL.
 
     22 vehicles (21 IDM humans a 1.3, b 2.0, noise 0.2 with sqrt(dt) scaling, 1 AV) on a ring whose
@@ -189,13 +189,9 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
 
     def __post_init__(self):
         validate(self)
-        if not self.num_av <= self.num_vehicles:
-            raise fail("num_av", self.num_av, f"an integer in [1, {self.num_vehicles}]")
+        self.check_av_count()
         if self.reward_form not in typing.get_args(RewardForm):
             raise fail("reward_form", self.reward_form, f"one of {typing.get_args(RewardForm)}")
-
-    def check_params(self, params: RingHRLParams) -> None:
-        check_rings_fit(self, params)
 
     def _build(self):
         return ring(
@@ -209,10 +205,6 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
             pi_history_steps=1,
         )
 
-    @property
-    def av_slots(self) -> np.ndarray:
-        return np.flatnonzero(self.scenario.av_mask())
-
     features = RING_FEATURES
 
     @property
@@ -222,9 +214,6 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
     def default_params(self) -> RingHRLParams:
         sim = self._build()[1].replace(av_accel_min=-0.5, av_accel_max=0.5)
         return RingHRLParams(sim=sim)
-
-    def sim_params(self, params: RingHRLParams, length) -> SimParams:
-        return params.sim.replace(road=params.sim.road.replace(length=length))
 
     def frame(self, state_traffic: TrafficState) -> jnp.ndarray:
         """One frame (5 num_av,): per AV [v_ego, v_lead, gap_lead, v_follow, gap_follow]."""
@@ -240,10 +229,7 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
         return r * speed.shape[-1] if self.reward_form == "n_mean_sq" else r
 
     def reset(self, key, params: RingHRLParams):
-        key_len, key_warm = jax.random.split(key)
-        length = draw_ring_length(key_len, params)
-        sim_params = self.sim_params(params, length)
-        traffic = self.scenario.warm_start(sim_params, key_warm, self.warmup_steps)
+        traffic, length = self.start_episode(key, params)
         obs = self.frame(traffic)
         frames = jnp.repeat(obs[None], NUM_FRAMES, axis=0)
         state = RingHRLState(traffic=traffic, length=length, t=jnp.zeros((), jnp.int32),
@@ -253,8 +239,7 @@ class RingHRLEnv(GoalSpeedSpaces, Env):
     def step(self, key, state: RingHRLState, action, params: RingHRLParams):
         sim_params = self.sim_params(params, state.length)
         command, bad_actions = _scale_action(jnp.reshape(action, (self.num_av,)), sim_params)
-        av_accel = jnp.zeros(self.num_vehicles).at[self.av_slots].set(command)
-        traffic = self.scenario.sim.step(sim_params, state.traffic, key, av_accel)
+        traffic = self.scenario.sim.step(sim_params, state.traffic, key, self.av_accel(command))
         frames = _push_frame(state.frames, self.frame(traffic))
         state = state.replace(traffic=traffic, t=state.t + 1, frames=frames)
         info = {

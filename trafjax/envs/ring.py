@@ -63,12 +63,6 @@ def check_length_range(params) -> None:
         raise fail("length_max", params.length_max, f">= length_min = {params.length_min}")
 
 
-def check_rings_fit(env, params) -> None:
-    """Refuse a ring env's params when ``env.num_vehicles`` do not fit on the shortest ring."""
-    validate(params)
-    check_ring_fits(env.num_vehicles, params.length_min, "length_min")
-
-
 @struct.dataclass
 class RingState:
     traffic: TrafficState
@@ -82,8 +76,54 @@ def draw_ring_length(key, params) -> jnp.ndarray:
         jnp.float32)
 
 
+class VariableLengthRing:
+    """What the ring tasks (``ring-v0``, ``ring-hrl-v0``) share: ``num_vehicles`` vehicles, the
+    ``num_av`` AV slots of the scenario (``av_slots``) under control, on a ring whose circumference
+    is drawn from the integers in [params.length_min, params.length_max] m at each reset, then
+    ``warmup_steps`` steps with the AVs driving as humans. The env gives ``_build() ->
+    (Scenario, SimParams)``; its params hold the simulator's as ``sim``."""
+
+    num_vehicles: int
+    num_av: int
+    warmup_steps: int
+
+    def check_av_count(self) -> None:
+        """Refuse more AVs than vehicles (call from ``__post_init__``)."""
+        if not self.num_av <= self.num_vehicles:
+            raise fail("num_av", self.num_av, f"an integer in [1, {self.num_vehicles}]")
+
+    def check_params(self, params) -> None:
+        """Refuse params on whose shortest ring the vehicles do not fit."""
+        validate(params)
+        check_ring_fits(self.num_vehicles, params.length_min, "length_min")
+
+    @property
+    def scenario(self) -> Scenario:
+        return self._build()[0]
+
+    @property
+    def av_slots(self) -> np.ndarray:
+        return np.flatnonzero(self.scenario.av_mask())
+
+    def sim_params(self, params, length) -> SimParams:
+        """The simulator's params on a ring of ``length`` m."""
+        return params.sim.replace(road=params.sim.road.replace(length=length))
+
+    def start_episode(self, key, params) -> tuple[TrafficState, jnp.ndarray]:
+        """-> (the traffic after the warm-up, the ring length drawn (m))."""
+        key_len, key_warm = jax.random.split(key)
+        length = draw_ring_length(key_len, params)
+        traffic = self.scenario.warm_start(self.sim_params(params, length), key_warm,
+                                           self.warmup_steps)
+        return traffic, length
+
+    def av_accel(self, command) -> jnp.ndarray:
+        """(num_vehicles,) m/s^2: ``command`` (num_av,) in the AV slots, 0 elsewhere."""
+        return jnp.zeros(self.num_vehicles).at[self.av_slots].set(command)
+
+
 @dataclasses.dataclass(frozen=True)
-class RingEnv(Env):
+class RingEnv(VariableLengthRing, Env):
     """Static shape of the ring task. ``av_controller`` other than ``external`` makes the AV run
     a built-in controller after the warm-up (the action is then ignored): this is how the
     hand-crafted controllers are evaluated on exactly the same task."""
@@ -100,16 +140,7 @@ class RingEnv(Env):
 
     def __post_init__(self):
         validate(self)
-        if not self.num_av <= self.num_vehicles:
-            raise fail("num_av", self.num_av, f"an integer in [1, {self.num_vehicles}]")
-
-    def check_params(self, params: RingParams) -> None:
-        check_rings_fit(self, params)
-
-    @property
-    def scenario(self) -> Scenario:
-        scenario, _ = self._build()
-        return scenario
+        self.check_av_count()
 
     def _build(self):
         return ring(
@@ -120,10 +151,6 @@ class RingEnv(Env):
             noise_form=self.noise_form,
             pi_history_steps=self.pi_history_steps,
         )
-
-    @property
-    def av_slots(self) -> np.ndarray:
-        return np.flatnonzero(self.scenario.av_mask())
 
     def default_params(self) -> RingParams:
         _, sim_params = self._build()
@@ -137,14 +164,8 @@ class RingEnv(Env):
         lo, hi = params.sim.av_accel_min, params.sim.av_accel_max
         return Box(np.float32(lo), np.float32(hi), (self.num_av,))
 
-    def sim_params(self, params: RingParams, length) -> SimParams:
-        return params.sim.replace(road=params.sim.road.replace(length=length))
-
     def reset(self, key, params: RingParams):
-        key_len, key_warm = jax.random.split(key)
-        length = draw_ring_length(key_len, params)
-        sim_params = self.sim_params(params, length)
-        traffic = self.scenario.warm_start(sim_params, key_warm, self.warmup_steps)
+        traffic, length = self.start_episode(key, params)
         state = RingState(traffic=traffic, length=length, t=jnp.zeros((), jnp.int32))
         return self.observe(params, state), state
 
@@ -162,8 +183,7 @@ class RingEnv(Env):
         traffic = state.traffic
         command, bad_actions = finite_action(action, sim_params.av_accel_min,
                                              sim_params.av_accel_max)
-        av_accel = jnp.zeros(self.num_vehicles).at[self.av_slots].set(command)
-        traffic = sim.step(sim_params, traffic, key, av_accel)
+        traffic = sim.step(sim_params, traffic, key, self.av_accel(command))
         state = state.replace(traffic=traffic, t=state.t + 1)
         terminated = jnp.any(traffic.collided) | traffic.invalid
         if self.av_controller != "external":  # built-in controllers: what they applied
