@@ -62,7 +62,31 @@ def finite_actions(action, shape) -> np.ndarray:
     return action
 
 
-class GymnasiumEnv(gymnasium.Env):
+class _JittedCalls:
+    """What both adapters keep: the functional env's jitted ``reset`` / ``step``, its params, the
+    key stream and the current state."""
+
+    def _bind(self, env: Env, params) -> None:
+        self.params = params
+        self._reset = jax.jit(env.reset)
+        self._step = jax.jit(env.step)
+        self._keys = _KeyStream()
+        self._state = None
+
+    def _restart(self, seed: int | None) -> np.ndarray:
+        """Reset the key stream (``seed``) and the env; -> the first observation, float32."""
+        self._keys.restart(seed, self.np_random)
+        obs, self._state = self._reset(self._keys.next(), self.params)
+        return np.asarray(obs, np.float32)
+
+    def _advance(self, action):
+        """One jitted step with ``action`` (already checked); -> the step's jax outputs."""
+        obs, self._state, reward, terminated, truncated, info = self._step(
+            self._keys.next(), self._state, action, self.params)
+        return obs, reward, terminated, truncated, info
+
+
+class GymnasiumEnv(_JittedCalls, gymnasium.Env):
     """One functional env behind the ``gymnasium.Env`` interface (numpy in, numpy out).
 
     ``reset`` and ``step`` are jitted once here; ``params`` stay traced, so swapping
@@ -76,26 +100,19 @@ class GymnasiumEnv(gymnasium.Env):
 
     def __init__(self, env: Env, params=None):
         self.env = env
-        self.params = env.default_params() if params is None else params
-        env.check_params(self.params)
-        self.observation_space = env.observation_space(self.params).to_gymnasium()
-        self.action_space = env.action_space(self.params).to_gymnasium()
-        self._reset = jax.jit(env.reset)
-        self._step = jax.jit(env.step)
-        self._keys = _KeyStream()
-        self._state = None
+        params = env.default_params() if params is None else params
+        env.check_params(params)
+        self.observation_space = env.observation_space(params).to_gymnasium()
+        self.action_space = env.action_space(params).to_gymnasium()
+        self._bind(env, params)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self._keys.restart(seed, self.np_random)
-        obs, self._state = self._reset(self._keys.next(), self.params)
-        return np.asarray(obs, np.float32), {}
+        return self._restart(seed), {}
 
     def step(self, action):
         action = finite_actions(action, self.action_space.shape)
-        obs, self._state, reward, terminated, truncated, info = self._step(
-            self._keys.next(), self._state, action, self.params
-        )
+        obs, reward, terminated, truncated, info = self._advance(action)
         info = {k: _to_numpy(v) for k, v in info.items()}
         return (np.asarray(obs, np.float32), float(reward), bool(terminated), bool(truncated),
                 info)
@@ -110,7 +127,7 @@ def _masked(info: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarr
     return out
 
 
-class GymnasiumVectorEnv(gymnasium.vector.VectorEnv):
+class GymnasiumVectorEnv(_JittedCalls, gymnasium.vector.VectorEnv):
     """``num_envs`` copies of a functional env stepped in one vmapped, jitted call.
 
     Finished episodes reset in the same step (``AutoresetMode.SAME_STEP``): the returned obs is
@@ -126,29 +143,22 @@ class GymnasiumVectorEnv(gymnasium.vector.VectorEnv):
         if not (isinstance(num_envs, int) and num_envs >= 1):
             raise ValidationError(f"num_envs = {num_envs!r}: must be an integer >= 1")
         self.env = AutoReset(Vmap(env, num_envs))
-        self.params = env.default_params() if params is None else params
-        env.check_params(self.params)
+        params = env.default_params() if params is None else params
+        env.check_params(params)
         self.num_envs = num_envs
-        self.single_observation_space = env.observation_space(self.params).to_gymnasium()
-        self.single_action_space = env.action_space(self.params).to_gymnasium()
+        self.single_observation_space = env.observation_space(params).to_gymnasium()
+        self.single_action_space = env.action_space(params).to_gymnasium()
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self._reset = jax.jit(self.env.reset)
-        self._step = jax.jit(self.env.step)
-        self._keys = _KeyStream()
-        self._state = None
+        self._bind(self.env, params)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self._keys.restart(seed, self.np_random)
-        obs, self._state = self._reset(self._keys.next(), self.params)
-        return np.asarray(obs, np.float32), {}
+        return self._restart(seed), {}
 
     def step(self, actions):
         actions = finite_actions(actions, self.action_space.shape)
-        obs, self._state, reward, terminated, truncated, info = self._step(
-            self._keys.next(), self._state, actions, self.params
-        )
+        obs, reward, terminated, truncated, info = self._advance(actions)
         terminated, truncated = np.asarray(terminated), np.asarray(truncated)
         info = {k: np.asarray(v) for k, v in info.items()}
         return (np.asarray(obs, np.float32), np.asarray(reward, np.float64), terminated,
