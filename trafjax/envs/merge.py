@@ -83,6 +83,7 @@ class MergeEnv(TrafficEnv):
     horizon: int = checked(750, POSITIVE_INT)
     warmup_steps: int = checked(0, NON_NEGATIVE_INT)
     sub_steps: int = checked(2, POSITIVE_INT)
+    dt: float = checked(0.5, POSITIVE, "s")  # simulator step
     exit_window: int = checked(10, POSITIVE_INT)
     num_slots: int = checked(200, POSITIVE_INT)
     controller: Controller = "policy"
@@ -92,7 +93,7 @@ class MergeEnv(TrafficEnv):
         self.check_static()
 
     def build(self):
-        return highways.merge(av_fraction=self.av_fraction, dt=0.5, num_slots=self.num_slots,
+        return highways.merge(av_fraction=self.av_fraction, dt=self.dt, num_slots=self.num_slots,
                               av_controller="human", controllers=("human", "external"))
 
     def default_params(self) -> MergeParams:
@@ -122,10 +123,11 @@ class MergeEnv(TrafficEnv):
                 allowed=traffic.lane_memory.allowed | ramp_av))
 
     def control(self, params, state: TrafficEnvState, action):
+        """The rows' vehicles take the action; every other vehicle drives as a human."""
         traffic, rows = state.traffic, state.rows
         controlled = jnp.zeros(traffic.num_slots, bool).at[rows].set(
             self.controller == "policy", mode="drop")
-        controller = jnp.where(controlled, controllers.EXTERNAL, traffic.controller)
+        controller = jnp.where(controlled, controllers.EXTERNAL, controllers.HUMAN_DRIVEN)
         av_accel = jnp.zeros(traffic.num_slots).at[rows].set(action, mode="drop")
         return traffic.replace(controller=controller.astype(jnp.int32)), av_accel
 
@@ -179,3 +181,19 @@ class Merge2Env(MergeEnv):
     av_fraction: float = checked(1.0 / 3.0, FRACTION)
     max_av: int = checked(17, POSITIVE_INT)
     name: str = "merge2-v0"
+
+
+@dataclasses.dataclass(frozen=True)
+class OpenMergeEnv(MergeEnv):
+    """``open-merge-v0``: the open merge of Ch. 7 (ITSC 2018) on the merge benchmark's road:
+    dt 0.2 s, each action held for 5 steps (actions every 1 s), horizon 600 actions (600 s), AV
+    penetration ``av_fraction`` (Ch. 7: 0, 2.5, 5, 10%; every (1 / av_fraction)-th inserted
+    vehicle an AV, ramp AVs driving as humans), at most 5 AV rows (the zero-padded n_RL of
+    10%), a 100 s all-human warm-up so the road is full when control starts."""
+
+    av_fraction: float = checked(0.1, FRACTION)
+    horizon: int = checked(600, POSITIVE_INT)
+    warmup_steps: int = checked(500, NON_NEGATIVE_INT)
+    sub_steps: int = checked(5, POSITIVE_INT)
+    dt: float = checked(0.2, POSITIVE, "s")
+    name: str = "open-merge-v0"

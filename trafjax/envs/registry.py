@@ -16,7 +16,8 @@ from trafjax.envs.flow_bottleneck import (
 from trafjax.envs.grid import Grid1Env, GridEnv
 from trafjax.envs.hrl_traffic import HighwayHRLEnv, RingHRLEnv
 from trafjax.envs.i210 import I210ImitationEnv
-from trafjax.envs.merge import Merge1Env, Merge2Env, MergeEnv
+from trafjax.envs.merge import Merge1Env, Merge2Env, MergeEnv, OpenMergeEnv
+from trafjax.envs.perturbed_ring import PerturbedRingEnv
 from trafjax.envs.platoon import PlatoonImitationEnv
 from trafjax.envs.ring import RingEnv
 from trafjax.validation import ValidationError
@@ -48,6 +49,8 @@ REGISTRY: dict[str, Callable[..., Env]] = {
     "merge0-v0": MergeEnv,
     "merge1-v0": Merge1Env,
     "merge2-v0": Merge2Env,
+    "open-merge-v0": OpenMergeEnv,
+    "perturbed-ring-v0": PerturbedRingEnv,
     "bottleneck0-v0": FlowBottleneckEnv,
     "bottleneck1-v0": FlowBottleneck1Env,
     "bottleneck2-v0": FlowBottleneck2Env,
