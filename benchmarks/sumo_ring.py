@@ -58,10 +58,13 @@ def _netconvert_binary() -> str:
     return str(Path(sumo.SUMO_HOME) / "bin" / "netconvert")
 
 
-def _arc_shape(radius: float, start: float, stop: float) -> str:
-    """SUMO ``shape`` string of a circular arc of ``radius`` metres between angles in radians."""
+def _arc_shape(radius: float, start: float, stop: float, centre=(0.0, 0.0)) -> str:
+    """SUMO ``shape`` string of a circular arc of ``radius`` metres about ``centre`` (x, y m)
+    between angles in radians."""
     angles = np.linspace(start, stop, ARC_POINTS)
-    return " ".join(f"{radius * math.cos(t):.4f},{radius * math.sin(t):.4f}" for t in angles)
+    cx, cy = centre
+    return " ".join(f"{cx + radius * math.cos(t):.4f},{cy + radius * math.sin(t):.4f}"
+                    for t in angles)
 
 
 def _write_nodes(path: Path, radius: float) -> None:
