@@ -1,30 +1,66 @@
 """Env steps/s of the Flow benchmark envs (issue 15's speed table), batch 1 and 64.
 
     python benchmarks/flow_env_throughput.py [--envs figureeight0-v0,...] [--batches 1,64]
-        [--steps 1500] [--repeats 3] [--json]
+        [--steps 1500] [--repeats 3] [--sumo [--sumo-episodes 1]] [--json]
 
 For each registered env name and batch size it compiles one ``lax.scan`` of ``--steps`` steps of
 ``AutoReset(Vmap(env, batch))`` with uniformly random actions (what a learner's rollout runs:
 env step, action sampling, resets at the horizon), runs it once to compile, then ``--repeats``
 times, and reports the best run: env steps/s (batch x steps / s) and vehicle steps/s (times the
-env's vehicle slots). Add envs with ``--envs``; rows are printed as a table or, with ``--json``,
-one JSON object per row.
+env's vehicle slots, occupied or not). Add envs with ``--envs``; rows are printed as a table
+or, with ``--json``, one JSON object per row.
+
+With ``--sumo`` the same run first times the SUMO networks of the requested envs
+(``benchmarks/sumo_flow_nets.py``: the merge and the figure eight in SUMO's own IDM and the Flow
+way, the bottlenecks in SUMO's IDM + LC2013; one simulation in one process, vehicle steps there
+count the vehicles present) and adds to each of our rows its env steps/s over SUMO's
+(``x_sumo``) and over the Flow way's (``x_flow-way``) on the same network. The grid has no
+SUMO network here. The persistent compilation cache is on (``trafjax.compile_cache``), so a
+second run with the same ``--steps`` and batches loads the programs (its ``compile s`` is then
+the load time).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import time
+from pathlib import Path
 
 import jax
 
+from trafjax import compile_cache
 from trafjax.envs import make
 from trafjax.envs.base import AutoReset, Vmap
 from trafjax.envs.traffic import HasScenario
 
-DEFAULT_ENVS = ("figureeight0-v0,figureeight1-v0,figureeight2-v0,grid0-v0,grid1-v0,merge0-v0,"
-                "bottleneck0-v0")
+DEFAULT_ENVS = ("figureeight0-v0,figureeight1-v0,figureeight2-v0,merge0-v0,merge1-v0,merge2-v0,"
+                "grid0-v0,grid1-v0,bottleneck0-v0,bottleneck1-v0,bottleneck2-v0")
+SUMO_NETWORK = {"figureeight": "figure_eight", "merge": "merge", "bottleneck0": "bottleneck0",
+                "bottleneck1": "bottleneck0", "bottleneck2": "bottleneck2"}
+"""Env name prefix -> its network in ``benchmarks/sumo_flow_nets.py`` (no SUMO grid there)."""
+
+
+def sumo_network(name: str) -> str | None:
+    """The ``sumo_flow_nets`` network of env ``name`` (e.g. ``merge1-v0`` -> ``merge``)."""
+    return next((net for prefix, net in SUMO_NETWORK.items() if name.startswith(prefix)), None)
+
+
+def sumo_rows(names, episodes: int) -> dict[tuple[str, str], dict]:
+    """(network, way) -> the SUMO / Flow-way row of every network that ``names`` run on."""
+    nets = _load_sumo_nets()
+    networks = dict.fromkeys(n for n in map(sumo_network, names) if n is not None)
+    return {(r["network"], r["way"]): r for r in nets.rows(networks, episodes)}
+
+
+def _load_sumo_nets():
+    """Import the sibling script ``benchmarks/sumo_flow_nets.py``."""
+    path = Path(__file__).with_name("sumo_flow_nets.py")
+    spec = importlib.util.spec_from_file_location("sumo_flow_nets", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def rollout_fn(env, params, batch: int, steps: int):
@@ -69,6 +105,26 @@ def measure(name: str, batch: int, steps: int, repeats: int) -> dict:
             "vehicle_steps_per_s": env_steps * slots / best, "device": jax.devices()[0].platform}
 
 
+def _with_ratios(row: dict, sumo: dict) -> dict:
+    """``row`` with ``x_<way>``: its env steps/s over each SUMO way's on the same network."""
+    net = sumo_network(row["env"])
+    return {**row, **{f"x_{way}": row["env_steps_per_s"] / r["env_steps_per_s"]
+                      for (n, way), r in sumo.items() if n == net}}
+
+
+def _print(row: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(row), flush=True)
+        return
+    name = row.get("env") or f"{row['network']} ({row['way']})"
+    batch = row.get("batch", 1)
+    ratios = " ".join(f"{row[k]:8.1f}x" if k in row else " " * 9
+                      for k in ("x_sumo", "x_flow-way"))
+    print(f"{name:26} {batch:5d} {row.get('compile_s', 0.0):9.1f} {row['run_s']:7.3f} "
+          f"{row['env_steps_per_s']:12.4g} {row['vehicle_steps_per_s']:12.4g} {ratios}",
+          flush=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -76,20 +132,22 @@ def main(argv=None) -> int:
     p.add_argument("--batches", default="1,64")
     p.add_argument("--steps", type=int, default=1500, help="steps per env per timed run")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--sumo", action="store_true",
+                   help="time the same networks in SUMO first and print the ratios")
+    p.add_argument("--sumo-episodes", type=int, default=1)
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    compile_cache.enable()
+    names = args.envs.split(",")
+    sumo = sumo_rows(names, args.sumo_episodes) if args.sumo else {}
     if not args.json:
-        print(f"{'env':20} {'batch':>5} {'compile s':>9} {'run s':>7} {'env steps/s':>12} "
-              f"{'veh steps/s':>12}")
-    for name in args.envs.split(","):
+        print(f"{'env':26} {'batch':>5} {'compile s':>9} {'run s':>7} {'env steps/s':>12} "
+              f"{'veh steps/s':>12} {'x sumo':>9} {'x flow':>9}")
+    for row in sumo.values():
+        _print(row, args.json)
+    for name in names:
         for batch in map(int, args.batches.split(",")):
-            row = measure(name, batch, args.steps, args.repeats)
-            if args.json:
-                print(json.dumps(row), flush=True)
-            else:
-                print(f"{name:20} {batch:5d} {row['compile_s']:9.1f} {row['run_s']:7.3f} "
-                      f"{row['env_steps_per_s']:12.4g} {row['vehicle_steps_per_s']:12.4g}",
-                      flush=True)
+            _print(_with_ratios(measure(name, batch, args.steps, args.repeats), sumo), args.json)
     return 0
 
 
