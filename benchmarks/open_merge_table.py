@@ -1,18 +1,19 @@
 """The open merge of Ch. 7 (``open-merge-v0``): throughput and speed, all human and with trained
 AVs, beside the thesis's numbers, and time-space diagrams.
 
-    python benchmarks/open_merge_table.py [--seeds 4] [--runs DIR,...] [--human-variants]
-                                          [--figures docs/figures/open_merge] [--json]
+    python benchmarks/open_merge_table.py [--seeds 4] [--runs DIR,...]
+        [--human dt0.2,dt0.5,unscaled] [--figures docs/figures/open_merge] [--json]
 
-Rows: the all-human merge (every AV driving as a human, ``controller="human"``; with
-``--human-variants`` also at the merge benchmark's dt 0.5 x 2 steps, to see whether the step
-changes the human traffic), then each ``--runs`` folder (a run trained on ``open-merge-v0`` or on
-``perturbed-ring-v0``: its deterministic policy, seed 0, run on the open merge at the run's
-penetration). Per row, mean +- std over ``--seeds`` episodes (vmapped, one program): the
-throughput (vehicles leaving the road per hour over the 600 s episode, after the env's warm-up),
-the mean speed of all vehicles (m/s), the share of vehicle-seconds on the main road below 5 m/s
-(the stop-and-go waves), the env's return, and the vehicles waiting to enter at the end. A
-time-space diagram of seed 0 of each row goes to ``--figures``.
+Rows: the all-human merge (every AV driving as a human, ``controller="human"``; ``--human``
+also at the merge benchmark's dt 0.5 x 2 steps, or with the 2018 papers' unscaled noise, to
+see what changes the human traffic), then each ``--runs`` folder (a run trained on
+``open-merge-v0`` or on ``perturbed-ring-v0``: its deterministic policy, seed 0, run on the
+open merge at the run's penetration). Per row, mean +- std over ``--seeds`` episodes
+(vmapped, one program): the throughput (vehicles leaving the road per hour over the 600 s
+episode, after the env's warm-up), the mean speed of all vehicles (m/s), the share of
+vehicle-seconds on the main road below 5 m/s (the stop-and-go waves), the env's return, and
+the vehicles waiting to enter at the end. A time-space diagram of seed 0 of each row goes to
+``--figures``.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from trafjax import runner
+from trafjax import compile_cache, runner
 from trafjax.envs import make
 from trafjax.rl.trainer import policy_episode
 from trafjax.sim import plot
@@ -87,12 +88,19 @@ def summarise(name: str, metrics: dict, wall_s: float) -> dict:
     return row
 
 
-def human_rows(seeds: int, variants: bool):
-    """(name, env, params, policy) of the all-human merge (and the dt 0.5 x 2 variant)."""
-    options = [("human, dt 0.2 x 5", {})]
-    if variants:
-        options.append(("human, dt 0.5 x 2", {"dt": 0.5, "sub_steps": 2}))
-    for name, extra in options:
+HUMAN_VARIANTS = {
+    "dt0.2": ("human, dt 0.2 x 5", {}),
+    "dt0.5": ("human, dt 0.5 x 2", {"dt": 0.5, "sub_steps": 2}),
+    "unscaled": ("human, dt 0.2 x 5, unscaled noise", {"noise_form": "unscaled"}),
+}
+"""All-human rows: the env as registered, at the merge benchmark's step, and with the noise of
+the 2018 papers (N(0, 0.2) per step, not scaled by sqrt(dt))."""
+
+
+def human_rows(variants: list[str]):
+    """(name, env, params, policy) of the all-human merge variants."""
+    for variant in variants:
+        name, extra = HUMAN_VARIANTS[variant]
         env, params = make("open-merge-v0", controller="human", **extra)
         zero = jnp.zeros(env.action_shape)
         yield name, env, params, lambda obs, zero=zero: zero
@@ -117,13 +125,15 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=int, default=4)
     p.add_argument("--runs", default="", help="run folders (comma-separated) to evaluate")
-    p.add_argument("--human-variants", action="store_true")
-    p.add_argument("--no-human", action="store_true", help="skip the all-human rows")
+    p.add_argument("--human", default="dt0.2",
+                   help=f"all-human rows, comma-separated, of {', '.join(HUMAN_VARIANTS)} "
+                        "(empty: none)")
     p.add_argument("--figures", type=Path, default=Path("docs/figures/open_merge"))
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     args.figures.mkdir(parents=True, exist_ok=True)
-    rows = [] if args.no_human else list(human_rows(args.seeds, args.human_variants))
+    compile_cache.enable(None)
+    rows = list(human_rows([h for h in args.human.split(",") if h]))
     rows += list(run_rows([r for r in args.runs.split(",") if r]))
     for name, env, params, policy in rows:
         t0 = time.perf_counter()

@@ -34,7 +34,7 @@ from trafjax.envs.rewards import desired_velocity_reward
 from trafjax.envs.traffic import Controller, TrafficEnv, TrafficEnvState
 from trafjax.sim import controllers, highways
 from trafjax.sim.state import AV, HUMAN, NO_LEADER, TrafficState
-from trafjax.sim.step import SimParams
+from trafjax.sim.step import NoiseForm, SimParams
 from trafjax.validation import (
     FRACTION,
     NON_NEGATIVE,
@@ -84,6 +84,7 @@ class MergeEnv(TrafficEnv):
     warmup_steps: int = checked(0, NON_NEGATIVE_INT)
     sub_steps: int = checked(2, POSITIVE_INT)
     dt: float = checked(0.5, POSITIVE, "s")  # simulator step
+    noise_form: NoiseForm = "sqrt_dt"  # the human drivers' noise (``sim.step.Simulator``)
     exit_window: int = checked(10, POSITIVE_INT)
     num_slots: int = checked(200, POSITIVE_INT)
     controller: Controller = "policy"
@@ -94,7 +95,8 @@ class MergeEnv(TrafficEnv):
 
     def build(self):
         return highways.merge(av_fraction=self.av_fraction, dt=self.dt, num_slots=self.num_slots,
-                              av_controller="human", controllers=("human", "external"))
+                              av_controller="human", controllers=("human", "external"),
+                              noise_form=self.noise_form)
 
     def default_params(self) -> MergeParams:
         sim = self._built[1]
