@@ -12,10 +12,10 @@ or, with ``--json``, one JSON object per row.
 
 With ``--sumo`` the same run first times the SUMO networks of the requested envs
 (``benchmarks/sumo_flow_nets.py``: the merge and the figure eight in SUMO's own IDM and the Flow
-way, the bottlenecks in SUMO's IDM + LC2013; one simulation in one process, vehicle steps there
-count the vehicles present) and adds to each of our rows its env steps/s over SUMO's
-(``x_sumo``) and over the Flow way's (``x_flow-way``) on the same network. The grid has no
-SUMO network here. The persistent compilation cache is on (``trafjax.compile_cache``), so a
+way, the grids with SUMO's Krauss and actuated lights, the bottlenecks in SUMO's IDM + LC2013;
+one simulation in one process, vehicle steps there count the vehicles present) and adds to each
+of our rows its env steps/s over SUMO's (``x_sumo``) and over the Flow way's (``x_flow-way``) on
+the same network. The persistent compilation cache is on (``trafjax.compile_cache``), so a
 second run with the same ``--steps`` and batches loads the programs (its ``compile s`` is then
 the load time).
 """
@@ -37,9 +37,10 @@ from trafjax.envs.traffic import HasScenario
 
 DEFAULT_ENVS = ("figureeight0-v0,figureeight1-v0,figureeight2-v0,merge0-v0,merge1-v0,merge2-v0,"
                 "grid0-v0,grid1-v0,bottleneck0-v0,bottleneck1-v0,bottleneck2-v0")
-SUMO_NETWORK = {"figureeight": "figure_eight", "merge": "merge", "bottleneck0": "bottleneck0",
-                "bottleneck1": "bottleneck0", "bottleneck2": "bottleneck2"}
-"""Env name prefix -> its network in ``benchmarks/sumo_flow_nets.py`` (no SUMO grid there)."""
+SUMO_NETWORK = {"figureeight": "figure_eight", "merge": "merge", "grid0": "grid0", "grid1": "grid1",
+                "bottleneck0": "bottleneck0", "bottleneck1": "bottleneck0",
+                "bottleneck2": "bottleneck2"}
+"""Env name prefix -> its network in ``benchmarks/sumo_flow_nets.py``."""
 
 
 def sumo_network(name: str) -> str | None:

@@ -1,6 +1,6 @@
 """Flow's benchmark networks in SUMO, timed through libsumo (issue 15's speed table).
 
-    python benchmarks/sumo_flow_nets.py [--networks merge,figure_eight,bottleneck0,...]
+    python benchmarks/sumo_flow_nets.py [--networks merge,figure_eight,grid0,bottleneck0,...]
         [--episodes 1] [--json]
 
 Each network is the road of one of our benchmark envs, generated as plain XML and converted with
@@ -15,6 +15,12 @@ Each network is the road of one of our benchmark envs, generated as plain XML an
   straights through one priority crossing (the vertical direction has the right of way), 402.7 m
   a lap (no junction-internal lanes, so the lap is ours exactly); 14 vehicles at rest evenly
   spaced; dt 0.1 s, 1500 env steps an episode.
+- ``grid0`` / ``grid1`` (grid0/1-v0): 3 x 3 / 5 x 5 lights 300 m apart on single-lane two-way
+  roads at 35 m/s, each row and column fed 300 veh/h per direction at 30 m/s 300 m before its
+  first light and left 100 m after its last (as ``trafjax.sim.grid_network``), vehicles going
+  straight; SUMO's actuated lights with a 3 s yellow (ours: an actuated plan in Python, the
+  agent's in the env); drivers SUMO's Krauss with Flow's grid parameters (``KRAUSS_VTYPE``);
+  dt 1 s, 400 env steps from an empty grid; no Flow way (Flow's grid humans are SUMO's).
 - ``bottleneck0`` / ``bottleneck2`` (bottleneck0/1-v0, bottleneck2-v0): the straight lane-drop
   road of ``sumo_multilane.sumo_open_road_throughput`` (IDM + LC2013), 625 veh/h per entry lane
   at 10 m/s, dt 0.5 s, 40 untimed warm-up steps, then 1500 env steps.
@@ -150,6 +156,63 @@ def build_figure_eight(workdir: Path, laps: int, r: float = RADIUS) -> tuple[Pat
     return sumo_ring.netconvert(workdir, "eight"), routes
 
 
+GRID_INNER, GRID_ENTRY, GRID_EXIT = 300.0, 300.0, 100.0  # m, as GridGeometry's defaults
+GRID_INFLOW, GRID_SPEED_IN, GRID_SPEED = 300.0, 30.0, 35.0  # veh/h per line, m/s, m/s
+KRAUSS_VTYPE = (f'    <vType id="{VTYPE}" carFollowModel="Krauss" accel="2.6" decel="7.5"'
+                ' minGap="2.5" maxSpeed="30" length="5" speedFactor="1" speedDev="0"/>')
+"""Flow's grid humans (SUMO's Krauss with Flow's min gap and decel, sigma SUMO's 0.5; capped at
+30 m/s), whose parameters our grid's Gipps drivers take (acc 2.6, decel 7.5, min gap 2.5)."""
+
+
+def _grid_lines(rows: int, cols: int) -> dict[str, list[tuple[float, float]]]:
+    """Line name -> its node coordinates (m) in driving order: entry point ``GRID_ENTRY`` before
+    the first light, the lights ``GRID_INNER`` apart (light (r, c) at (c, r) x GRID_INNER), the
+    exit point ``GRID_EXIT`` after the last; each row and column both ways (as grid_network)."""
+    xs, ys = np.arange(cols) * GRID_INNER, np.arange(rows) * GRID_INNER
+    lines = {}
+    for r, y in enumerate(ys):
+        lines[f"row{r}_east"] = [(xs[0] - GRID_ENTRY, y), *((x, y) for x in xs),
+                                 (xs[-1] + GRID_EXIT, y)]
+        lines[f"row{r}_west"] = [(xs[-1] + GRID_ENTRY, y), *((x, y) for x in xs[::-1]),
+                                 (xs[0] - GRID_EXIT, y)]
+    for c, x in enumerate(xs):
+        lines[f"col{c}_north"] = [(x, ys[0] - GRID_ENTRY), *((x, y) for y in ys),
+                                  (x, ys[-1] + GRID_EXIT)]
+        lines[f"col{c}_south"] = [(x, ys[-1] + GRID_ENTRY), *((x, y) for y in ys[::-1]),
+                                  (x, ys[0] - GRID_EXIT)]
+    return lines
+
+
+def build_grid(workdir: Path, rows: int, cols: int) -> tuple[Path, Path]:
+    """Flow's light grid (``grid0``: 3 x 3, ``grid1``: 5 x 5): single-lane two-way roads at
+    ``GRID_SPEED``, a light at every crossing (SUMO's actuated program, 3 s yellow), each row
+    and column fed ``GRID_INFLOW`` veh/h per direction at ``GRID_SPEED_IN``, vehicles going
+    straight (one route per line: entry, inner and exit edges). Returns net, routes."""
+    lines = _grid_lines(rows, cols)
+    light = {(x, y): f"J{int(y // GRID_INNER)}_{int(x // GRID_INNER)}"
+             for pts in lines.values() for x, y in pts[1:-1]}
+    nodes = [f'    <node id="{n}" x="{x:.1f}" y="{y:.1f}" type="traffic_light"'
+             ' tlType="actuated"/>' for (x, y), n in light.items()]
+    edges, routes = [], [KRAUSS_VTYPE]
+    for name, pts in lines.items():
+        ends = {0: f"{name}_in", len(pts) - 1: f"{name}_out"}
+        nodes += [f'    <node id="{ends[k]}" x="{pts[k][0]:.1f}" y="{pts[k][1]:.1f}"'
+                  ' type="priority"/>' for k in ends]
+        ids = [ends.get(k) or light[pt] for k, pt in enumerate(pts)]
+        for k in range(len(pts) - 1):
+            length = math.dist(pts[k], pts[k + 1])
+            edges.append(_edge(f"{name}_{k}", ids[k], ids[k + 1], length, 1, speed=GRID_SPEED))
+        routes += [f'    <route id="{name}" edges="'
+                   + " ".join(f"{name}_{k}" for k in range(len(pts) - 1)) + '"/>',
+                   f'    <flow id="{name}" type="{VTYPE}" route="{name}" begin="0" end="1e6"'
+                   f' vehsPerHour="{GRID_INFLOW}" departSpeed="{GRID_SPEED_IN}"/>']
+    _write_xml(workdir / "grid.nod.xml", "nodes", nodes)
+    _write_xml(workdir / "grid.edg.xml", "edges", edges)
+    _write_xml(workdir / "grid.rou.xml", "routes", routes)
+    return (sumo_ring.netconvert(workdir, "grid", "--tls.yellow.time", "3"),
+            workdir / "grid.rou.xml")
+
+
 def insert_on_loop(num_vehicles: int, lengths: dict[str, float]) -> list[str]:
     """Add ``num_vehicles`` at rest, fronts evenly spaced over the loop of edges ``lengths``
     (in driving order), each on the route that starts on its edge; returns their ids."""
@@ -199,6 +262,8 @@ def _running(network: str, workdir: Path, total_sim_steps: int, dt: float) -> It
 
     if network == "merge":
         net, routes = build_merge(workdir)
+    elif network in GRIDS:
+        net, routes = build_grid(workdir, GRIDS[network], GRIDS[network])
     else:
         lap = sum(figure_eight_lengths().values())
         net, routes = build_figure_eight(
@@ -213,10 +278,13 @@ def _running(network: str, workdir: Path, total_sim_steps: int, dt: float) -> It
         libsumo.close()
 
 
-NETWORKS = {  # name -> (dt s, simulation steps per env step, env steps per episode)
-    "merge": (0.5, 2, 750),
-    "figure_eight": (0.1, 1, 1500),
+NETWORKS = {  # name -> (dt s, simulation steps per env step, env steps per episode, ways)
+    "merge": (0.5, 2, 750, ("sumo", "flow-way")),
+    "figure_eight": (0.1, 1, 1500, ("sumo", "flow-way")),
+    "grid0": (1.0, 1, 400, ("sumo",)),
+    "grid1": (1.0, 1, 400, ("sumo",)),
 }
+GRIDS = {"grid0": 3, "grid1": 5}  # name -> lights per row and column
 BOTTLENECKS = {"bottleneck0": 1, "bottleneck2": 2}  # name -> Flow's scaling factor N
 
 
@@ -225,7 +293,7 @@ def time_network(network: str, way: str, episodes: int = 1, seed: int = 0) -> di
     ``"sumo"`` or ``"flow-way"``; returns one row (see the module docstring)."""
     import libsumo
 
-    dt, per_env_step, horizon = NETWORKS[network]
+    dt, per_env_step, horizon, _ = NETWORKS[network]
     sim_steps, present, wall = horizon * per_env_step, 0, 0.0
     rng = np.random.default_rng(seed)
     for _ in range(episodes):
@@ -260,20 +328,20 @@ def _row(network, way, env_steps, sim_steps, present, wall) -> dict:
 
 def rows(networks, episodes: int = 1) -> list[dict]:
     """The rows of every network in ``networks``: SUMO and the Flow way for the merge and the
-    figure eight, SUMO for the bottlenecks."""
+    figure eight, SUMO for the grids and the bottlenecks (Flow's humans there are SUMO's)."""
     out = []
     for name in networks:
         if name in BOTTLENECKS:
             out.append(time_bottleneck(name))
         else:
-            out += [time_network(name, way, episodes) for way in ("sumo", "flow-way")]
+            out += [time_network(name, way, episodes) for way in NETWORKS[name][3]]
     return out
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--networks", default="merge,figure_eight,bottleneck0,bottleneck2")
+    p.add_argument("--networks", default="merge,figure_eight,grid0,grid1,bottleneck0,bottleneck2")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)

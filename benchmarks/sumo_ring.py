@@ -123,8 +123,9 @@ def _write_routes(path: Path, laps: int, vtypes: tuple[str, ...] | None = None) 
     path.write_text("<routes>\n" + "\n".join(lines) + "\n</routes>\n")
 
 
-def netconvert(workdir: Path, name: str) -> Path:
-    """Run netconvert on ``workdir/name.nod.xml`` and ``.edg.xml``; return the ``.net.xml``."""
+def netconvert(workdir: Path, name: str, *extra: str) -> Path:
+    """Run netconvert on ``workdir/name.nod.xml`` and ``.edg.xml`` (``extra``: further
+    options); return the ``.net.xml``."""
     net = workdir / f"{name}.net.xml"
     cmd = [
         _netconvert_binary(),
@@ -134,6 +135,7 @@ def netconvert(workdir: Path, name: str) -> Path:
         "--no-internal-links", "true",
         "--no-turnarounds", "true",
         "--no-warnings", "true",
+        *extra,
     ]  # fmt: skip
     subprocess.run(cmd, check=True, capture_output=True)
     return net

@@ -67,3 +67,20 @@ def test_figure_eight_runs_ten_steps_with_fourteen_vehicles(nets, tmp_path, way)
         speeds = [libsumo.vehicle.getSpeed(v) for v in ids]
     assert len(ids) == nets.FIGURE_EIGHT_VEHICLES and collisions == 0
     assert all(0.0 < v < 1.5 for v in speeds)  # from rest, at most 1 m/s^2 for 1 s (+ noise)
+
+
+def test_grid0_has_flows_lights_and_fills(nets, tmp_path):
+    with nets._running("grid0", tmp_path, 30, 1.0):
+        edges = [e for e in libsumo.edge.getIDList() if not e.startswith(":")]
+        assert len(edges) == 12 * 4  # 12 lines (3 rows, 3 columns, both ways) of 4 edges
+        assert len(libsumo.trafficlight.getIDList()) == 9
+        assert libsumo.lane.getLength("row0_east_0_0") == pytest.approx(300.0, abs=0.1)
+        assert libsumo.lane.getLength("row0_east_3_0") == pytest.approx(100.0, abs=0.1)
+        departed, arrived, collisions = 0, 0, 0
+        for _ in range(30):  # one vehicle per line every 12 s, the first at 0 s
+            libsumo.simulationStep()
+            departed += libsumo.simulation.getDepartedNumber()
+            arrived += libsumo.simulation.getArrivedNumber()
+            collisions += libsumo.simulation.getCollidingVehiclesNumber()
+        present = libsumo.vehicle.getIDCount()
+    assert 24 <= departed <= 36 and departed == present + arrived and collisions == 0
