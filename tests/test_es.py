@@ -63,6 +63,20 @@ def test_ars_step_hand_values():
     np.testing.assert_allclose(step, [0.0, 4.0 / (2 * sigma_r), -4.0 / (2 * sigma_r)], rtol=1e-5)
 
 
+def test_pair_centred_removes_the_pair_baseline():
+    """A per-pair offset (the ring length each pair drew) changes neither the centred returns nor
+    the ARS step on them; top b then keeps the largest |r+ - r-|, not the largest offset."""
+    r_plus, r_minus = jnp.array([1.0, 5.0, 0.0]), jnp.array([0.0, 1.0, 4.0])
+    half_plus, half_minus = population.pair_centred(r_plus, r_minus)
+    np.testing.assert_allclose(half_plus, [0.5, 2.0, -2.0])
+    np.testing.assert_allclose(half_minus, [-0.5, -2.0, 2.0])
+    offset = jnp.array([100.0, 0.0, -50.0])
+    shifted = population.pair_centred(r_plus + offset, r_minus + offset)
+    np.testing.assert_allclose(shifted[0], half_plus, atol=1e-5)
+    step = ars.ars_step(*shifted, jnp.eye(3), b=2)  # |d| = 1, 4, 4: directions 1 and 2
+    np.testing.assert_allclose(step, [0.0, 4.0 / (2 * 2.0), -4.0 / (2 * 2.0)], rtol=1e-5)
+
+
 def test_episode_masks_steps_after_the_end():
     """Past PointMass's truncation at 100 steps nothing more is counted."""
     act = lambda obs: -obs[:1]  # noqa: E731

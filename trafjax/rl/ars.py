@@ -8,9 +8,13 @@ directions by max(r+_k, r-_k) (the "-t") and steps
 
     M <- M + lr / (b sigma_R) sum_{k in top b} (r+_k - r-_k) delta_k,
 
-with sigma_R the std of the 2b returns used. M's output is read in [-1, 1] and mapped (clipped) to
-the action box by ``scale_action`` (for ring-v0, [-1, 1] m/s^2 itself). The unperturbed policy is
-evaluated each iteration alongside (``policy_return``).
+with sigma_R the std of the 2b returns used. With ``pair_baseline`` (the default) the returns are
+first centred on each pair's mean (``population.pair_centred``): on a task drawn at random per
+episode (ring-v0's length) the raw max(r+, r-) would keep the directions that drew the longest
+rings and sigma_R would measure the spread of the lengths, not of the perturbations' effects;
+centred, top b keeps the largest |r+ - r-| and sigma_R is their rms. M's output is read in
+[-1, 1] and mapped (clipped) to the action box by ``scale_action`` (for ring-v0, [-1, 1] m/s^2
+itself). The unperturbed policy is evaluated each iteration alongside (``policy_return``).
 
 ``make_train(ARSConfig(...), env, env_params)`` returns a ``Trainer``; float config fields
 (``nu``, ``lr``) are traced hyperparameters.
@@ -31,6 +35,7 @@ from trafjax.rl.population import (
     antithetic_members,
     evaluate_population,
     merge_perturbed_obs,
+    pair_centred,
     population_keys,
     population_metrics,
 )
@@ -50,6 +55,7 @@ class ARSConfig(PopulationBudget):
     nu: float = checked(0.02, POSITIVE)  # exploration noise std on M
     lr: float = checked(0.02, POSITIVE)  # step size alpha
     normalize_obs: bool = True
+    pair_baseline: bool = True  # centre the returns per pair before top b and sigma_R
 
     def check(self) -> None:
         super().check()
@@ -104,7 +110,10 @@ def make_train(config: ARSConfig, env, env_params) -> Trainer:
             env, env_params, apply, antithetic_members(state.params, deltas, hp["nu"]),
             state.obs_stats, population_keys(k_env, n, config.episodes_per_member),
             config.episode_length)
-        step = ars_step(returns[:n], returns[n:-1], deltas, config.top_b)
+        r_plus, r_minus = returns[:n], returns[n:-1]
+        if config.pair_baseline:
+            r_plus, r_minus = pair_centred(r_plus, r_minus)
+        step = ars_step(r_plus, r_minus, deltas, config.top_b)
         obs_stats = (merge_perturbed_obs(state.obs_stats, moments) if config.normalize_obs
                      else state.obs_stats)
         new_state = state.replace(params=state.params + hp["lr"] * step, obs_stats=obs_stats,

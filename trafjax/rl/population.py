@@ -79,6 +79,15 @@ def antithetic_members(center, noise, scale):
     return jnp.concatenate([center + scale * noise, center - scale * noise, center[None]])
 
 
+def pair_centred(r_plus, r_minus):
+    """Returns of antithetic pairs less each pair's mean, (r+ - r-)/2 and (r- - r+)/2, from
+    r+- (N,). The two members of a pair share their episode keys (``population_keys``), so the
+    pair's mean is the baseline of its task draw (on ring-v0: the ring length, which moves a
+    return by far more than a perturbation does); what is left is the perturbation's effect."""
+    half = (r_plus - r_minus) / 2
+    return half, -half
+
+
 def population_keys(key, num_directions: int, episodes_per_member: int):
     """Episode keys (2N + 1, E) matching ``antithetic_members``: the two members of pair i share
     row i (common random numbers); the last row, for the unperturbed policy, is its own."""
