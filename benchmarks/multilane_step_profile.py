@@ -1,6 +1,8 @@
 """Where the multi-lane step's time goes: the pieces of ``Simulator.step`` on the filled I-210
 network, each timed alone under ``jit`` + ``vmap``, with the position order kept in the state
-(``trafjax.sim.order``) and sorted afresh (``position_order`` None, the earlier path).
+(``trafjax.sim.order``) and sorted afresh (``position_order`` None, the earlier path); the
+lane changes with MOBIL evaluated for every slot and for the due ones only
+(``Simulator.lane_change_capacity``, which the whole step uses).
 
     python benchmarks/multilane_step_profile.py [--batches 1,64] [--steps 30] [--warmup-s 1500]
 
@@ -39,6 +41,8 @@ def pieces(sim, params):
             net, road, s),
         "lane changes (neighbours + MOBIL + conflicts)": lambda s, k: lane_change.change_lanes(
             sim.accel_fn, net, params, s).lane,
+        "lane changes, due slots only (capacity)": lambda s, k: lane_change.change_lanes(
+            sim.accel_fn, net, params, s, sim.lane_change_capacity).lane,
         "own-lane leaders (update_leaders)": lambda s, k: sim_step.update_leaders(
             net, road, s).gap,
         "move + outflow + order repair + inflow": lambda s, k: inflow.apply_lane_inflow(

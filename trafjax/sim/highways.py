@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from trafjax.sim.lane_change import LaneChangeParams
+from trafjax.sim.lane_change import LaneChangeParams, decision_capacity
 from trafjax.sim.lanes import Segment, road_from_segments
 from trafjax.sim.network import Network
 from trafjax.sim.scenarios import Scenario, checked, default_human
@@ -37,7 +37,10 @@ def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
     keeping their lane. ``lane_change_from`` (L,) m: where each lane opens to changes (default:
     its start). ``human`` / ``lane_change`` override fields of the human-model and
     ``LaneChangeParams`` defaults; the other ``sim_options`` go to ``Simulator``
-    (``merge_courtesy`` defaults to whether some lane ends before the exit).
+    (``merge_courtesy`` defaults to whether some lane ends before the exit;
+    ``lane_change_capacity`` to the most decisions due in one step of ``dt``,
+    ``lane_change.decision_capacity``: the same results, less work where dt is below the
+    decision period).
     """
     fields = {} if lane_change_from is None else {"lane_change_from": lane_change_from}
     lanes_held = max((s.lanes.stop for s in segments), default=0)
@@ -49,10 +52,13 @@ def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
         raise fail("lanes", num_lanes, ">= 2 (a single-lane road is scenarios.open_road)")
     sim_options.setdefault("av_controller", "external" if av_fraction > 0 else "human")
     sim_options.setdefault("merge_courtesy", bool(np.any(np.asarray(road.lane_end) < road.length)))
+    lane_change_params = LaneChangeParams(**(lane_change or {}))
+    sim_options.setdefault("lane_change_capacity", decision_capacity(
+        num_slots, dt, float(lane_change_params.decision_period)))
     sim = Simulator(Network("open", num_slots, num_lanes=num_lanes), human_model=human_model,
                     **sim_options)
     params = SimParams(dt=dt, road=road, human=default_human(human_model, **(human or {})),
-                       noise=noise, lane_change=LaneChangeParams(**(lane_change or {})))
+                       noise=noise, lane_change=lane_change_params)
     return checked(Scenario(sim, num_initial=0), params)
 
 

@@ -35,10 +35,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-from trafjax.sim import lanes, models
-from trafjax.sim.neighbours import OFFSETS, Neighbours, find_neighbours
+from trafjax.sim import lanes, models, neighbours
+from trafjax.sim.neighbours import OFFSETS, Neighbours, SortedLanes, find_neighbours, pick
 from trafjax.sim.network import Network, speed_limit_ahead
 from trafjax.sim.state import NO_LEADER, TrafficState
 from trafjax.validation import FRACTION, NON_NEGATIVE, POSITIVE, Validated, checked
@@ -99,6 +100,39 @@ def decision_due(p: LaneChangeParams, time, dt, num_slots: int):
         (time - dt) / p.decision_period + phase)
 
 
+def decision_capacity(num_slots: int, dt: float, decision_period: float) -> int:
+    """The most slots ``decision_due`` marks in one step of ``dt`` (s): the most of the phases
+    frac(i GOLDEN) that fit in an arc of ``dt / decision_period`` of the circle (a slot is due
+    when its phase plus time / period crosses an integer), with room for float32 rounding of the
+    time; ``num_slots`` when ``dt`` >= the period (every slot decides every step)."""
+    if not decision_period > 0.0 or dt / decision_period + 2e-3 >= 1.0:
+        return num_slots  # (a bad period is refused by the params' own check)
+    arc = dt / decision_period + 2e-3
+    phase = np.sort(np.mod(np.arange(num_slots) * GOLDEN, 1.0))
+    ends = np.concatenate([phase, phase + 1.0])
+    most = np.max(np.searchsorted(ends, phase + arc, side="right") - np.arange(num_slots))
+    return int(min(num_slots, most + 1))
+
+
+@struct.dataclass
+class Deciders:
+    """The vehicles whose decisions are evaluated: ``slot`` (K,) int32 (``num_slots`` marks an
+    unused entry), and their ``lane``, ``position`` (m), ``speed`` (m/s) and ``length`` (m),
+    (K,) each; every slot (K = N) when built with ``slot`` None."""
+
+    slot: jnp.ndarray
+    lane: jnp.ndarray
+    position: jnp.ndarray
+    speed: jnp.ndarray
+    length: jnp.ndarray
+
+    @classmethod
+    def of(cls, state: TrafficState, slot=None) -> Deciders:
+        me = jnp.arange(state.num_slots) if slot is None else slot
+        return cls(me, *(pick(x, slot) for x in (state.lane, state.position, state.speed,
+                                                 state.length)))
+
+
 def _accel(accel_fn, driver, dt, who, v, v_lead, gap):
     """Noise-free model accelerations (m/s^2) of the vehicles in slots ``who`` (any shape;
     ``NO_LEADER`` gives 0), all in one call of the model."""
@@ -106,34 +140,35 @@ def _accel(accel_fn, driver, dt, who, v, v_lead, gap):
     return jnp.where(who != NO_LEADER, accel_fn(d, v, v_lead, gap, dt), 0.0)
 
 
-def _ahead(network: Network, road, state: TrafficState, nb: Neighbours, row: int):
+def _ahead(network: Network, road, d: Deciders, nb: Neighbours, row: int):
     """Gap (m) and speed (m/s) of what lies ahead in the lane of row ``row``: its leader, or the
     lane's end where that is closer."""
     gap, v_lead = nb.leader_gap[row], nb.leader_speed[row]
     if network.topology == "open":
-        lane = state.lane + OFFSETS[row]
-        gap, v_lead = lanes.lane_end_obstacle(road, lane, state.position, gap, v_lead)
+        lane = d.lane + OFFSETS[row]
+        gap, v_lead = lanes.lane_end_obstacle(road, lane, d.position, gap, v_lead)
     return gap, v_lead
 
 
-def _gains(accel_fn, network: Network, params, state: TrafficState, nb: Neighbours):
-    """MOBIL margins (2, N) and safety (2, N) of the moves right (row 0) and left (row 1),
-    from the nine accelerations each candidate needs, evaluated in one batch."""
+def _gains(accel_fn, network: Network, params, state: TrafficState, d: Deciders,
+           nb: Neighbours):
+    """MOBIL margins (2, K) and safety (2, K) of the deciders' moves right (row 0) and left
+    (row 1), from the nine accelerations each candidate needs, evaluated in one batch."""
     road, dt, lc = params.road, params.dt, params.lane_change
     v0 = speed_limit_ahead(road, state.position, params.limit_decel)
     driver = state.driver.replace(v0=jnp.minimum(state.driver.v0, v0))
-    v, me = state.speed, jnp.arange(state.num_slots)
+    v, me = d.speed, d.slot
     o, o_gap, v_o = nb.follower[1], nb.follower_gap[1], nb.follower_speed[1]
-    own_gap, own_v = _ahead(network, road, state, nb, 1)
-    ahead = [_ahead(network, road, state, nb, row) for row in (0, 2)]
+    own_gap, own_v = _ahead(network, road, d, nb, 1)
+    ahead = [_ahead(network, road, d, nb, row) for row in (0, 2)]
     who, speed, lead_speed, gap = [me, o, o], [v, v_o, v_o], [own_v, v, nb.leader_speed[1]], [
-        own_gap, o_gap, o_gap + state.length + nb.leader_gap[1]]
+        own_gap, o_gap, o_gap + d.length + nb.leader_gap[1]]
     for row, (lead_gap, v_lead) in zip((0, 2), ahead, strict=True):
         n, n_gap, v_n = nb.follower[row], nb.follower_gap[row], nb.follower_speed[row]
         who += [me, n, n]
         speed += [v, v_n, v_n]
         lead_speed += [v_lead, nb.leader_speed[row], v]
-        gap += [lead_gap, n_gap + state.length + nb.leader_gap[row], n_gap]
+        gap += [lead_gap, n_gap + d.length + nb.leader_gap[row], n_gap]
     a = _accel(accel_fn, driver, dt, jnp.stack(who), jnp.stack(speed), jnp.stack(lead_speed),
                jnp.stack(gap))
     a_old_gain = a[2] - a[1]
@@ -151,24 +186,24 @@ def _gains(accel_fn, network: Network, params, state: TrafficState, nb: Neighbou
         safe &= v <= models.safe_velocity(v, v_lead, lead_gap, dt)
         safe &= (n == NO_LEADER) | (v_n <= models.safe_velocity(v_n, v, n_gap, dt))
         margins.append(margin)
-        safes.append(safe & _lane_allows(network, road, lc, state, OFFSETS[row]))
+        safes.append(safe & _lane_allows(network, road, lc, d, OFFSETS[row]))
     return jnp.stack(margins), jnp.stack(safes)
 
 
-def _lane_allows(network: Network, road, lc: LaneChangeParams, state: TrafficState, offset: int):
-    """(N,) bool: the lane ``offset`` away exists beside the vehicle; on an open road both lanes
+def _lane_allows(network: Network, road, lc: LaneChangeParams, d: Deciders, offset: int):
+    """(K,) bool: the lane ``offset`` away exists beside the vehicle; on an open road both lanes
     are open to changes there (``lanes.change_open_at``) and the target is not in its own
     mandatory zone (``_end_ratio`` < 1) unless it leads further than the vehicle's own lane
     (which, once the own lane is in its mandatory zone, is the only way allowed)."""
-    target = state.lane + offset
+    target = d.lane + offset
     exists = (target >= 0) & (target < network.num_lanes)
     if network.topology != "open":
         return exists
-    x = state.position
-    exists &= lanes.lane_open_at(road, target, x, x - state.length)
-    exists &= lanes.change_open_at(road, state.lane, x) & lanes.change_open_at(road, target, x)
-    return exists & jnp.where(_end_ratio(road, lc, state.lane, x) < 1.0,
-                              _leads_further(road, state, offset),
+    x = d.position
+    exists &= lanes.lane_open_at(road, target, x, x - d.length)
+    exists &= lanes.change_open_at(road, d.lane, x) & lanes.change_open_at(road, target, x)
+    return exists & jnp.where(_end_ratio(road, lc, d.lane, x) < 1.0,
+                              _leads_further(road, d, offset),
                               _end_ratio(road, lc, target, x) >= 1.0)
 
 
@@ -180,9 +215,10 @@ def _end_ratio(road, lc: LaneChangeParams, lane, x):
     return lanes.distance_to_end(road, lane, x) / (lc.mandatory_distance * hops)
 
 
-def _leads_further(road, state: TrafficState, offset: int):
-    """(N,) bool: the lane ``offset`` away ends later than the own lane, or at the same place
-    but fewer changes from a lane that runs further."""
+def _leads_further(road, state: TrafficState | Deciders, offset: int):
+    """(K,) bool: the lane ``offset`` away ends later than the own lane, or at the same place
+    but fewer changes from a lane that runs further (``state``: any struct with the vehicles'
+    ``position`` and ``lane``)."""
     x, own, target = state.position, state.lane, state.lane + offset
     hops = lanes.hops_to_longer(road)
     num_lanes = road.lane_end.shape[-1]
@@ -192,34 +228,81 @@ def _leads_further(road, state: TrafficState, offset: int):
     return (target_end > own_end) | ((target_end == own_end) & fewer)
 
 
-def _urgency(network: Network, road, lc: LaneChangeParams, state: TrafficState, offset: int):
-    """(N,) m/s^2 added to the incentive of a move towards a lane that leads further than the
+def _urgency(network: Network, road, lc: LaneChangeParams, d: Deciders, offset: int):
+    """(K,) m/s^2 added to the incentive of a move towards a lane that leads further than the
     vehicle's own (``_leads_further``): ``mandatory_gain (1 - _end_ratio)+`` (with one change to
     make, ``mandatory_gain (1 - d / mandatory_distance)+`` for the own lane ending ``d`` ahead)."""
     if network.topology != "open":
-        return jnp.zeros_like(state.position)
-    ratio = _end_ratio(road, lc, state.lane, state.position)
+        return jnp.zeros_like(d.position)
+    ratio = _end_ratio(road, lc, d.lane, d.position)
     urgency = lc.mandatory_gain * jnp.clip(1.0 - ratio, 0.0, 1.0)
-    return jnp.where(_leads_further(road, state, offset), urgency, 0.0)
+    return jnp.where(_leads_further(road, d, offset), urgency, 0.0)
 
 
-def change_lanes(accel_fn, network: Network, params, state: TrafficState) -> TrafficState:
+def change_lanes(accel_fn, network: Network, params, state: TrafficState,
+                 capacity: int | None = None) -> TrafficState:
     """Make this step's lane changes (``params``: ``SimParams``; ``accel_fn``: the human model).
 
     Due vehicles (``decision_due``) that are allowed and whose last change is at least
     ``min_interval`` old pick the better of their safe, wanted candidates; conflicts over one
     gap are resolved by incentive. Positions and speeds are unchanged; ``state.lane`` and
     ``state.lane_memory`` are updated (own-lane leaders are recomputed by the caller).
+
+    ``capacity`` (static; None: N): MOBIL is evaluated for the first ``capacity`` eligible
+    slots only, gathered into arrays of that length (``decision_capacity`` is enough on a road
+    where no lane ends early); in a step with more eligible slots, for all of them instead. The
+    result is the same either way: the others' decisions are not due.
     """
-    road, lc, mem, n = params.road, params.lane_change, state.lane_memory, state.num_slots
-    nb = find_neighbours(network, road, state)
-    margin, ok = _gains(accel_fn, network, params, state, nb)
-    margin = margin + jnp.stack([_urgency(network, road, lc, state, d) for d in (-1, 1)])
-    due = decision_due(lc, state.time, params.dt, n)
+    n = state.num_slots
+    eligible = _eligible(network, params, state)
+    s = neighbours.sort_lanes(network.num_lanes, state)
+    if capacity is None or capacity >= n:
+        lane, memory = _decide(accel_fn, network, params, state, s, eligible)
+        return state.replace(lane=jax.lax.stop_gradient(lane), lane_memory=memory)
+    slot = jnp.nonzero(eligible, size=capacity, fill_value=n)[0].astype(jnp.int32)
+    few = _decide(accel_fn, network, params, state, s, eligible, slot)
+
+    def everyone(carry):
+        _, lane, memory = carry
+        now = state.replace(lane=lane, lane_memory=memory)
+        return (jnp.zeros((), bool), *_decide(
+            accel_fn, network, params, now, neighbours.sort_lanes(network.num_lanes, now),
+            _eligible(network, params, now)))
+
+    # more eligible than capacity: every slot instead, in a loop of at most one pass (under
+    # vmap a lax.cond would run both branches every step; the loop runs only when some road of
+    # the batch needs it). Its inputs come in through the carry, so that XLA's loop-invariant
+    # code motion cannot hoist the full evaluation out of the loop.
+    over = jnp.sum(eligible) > capacity
+    _, lane, memory = jax.lax.while_loop(lambda c: c[0], everyone,
+                                         (over, state.lane, state.lane_memory))
+    lane, memory = jax.tree.map(lambda full, part: jnp.where(over, full, part), (lane, memory),
+                                few)
+    return state.replace(lane=jax.lax.stop_gradient(lane), lane_memory=memory)
+
+
+def _eligible(network: Network, params, state: TrafficState):
+    """(N,) bool: active, allowed slots whose decision is due (``decision_due``, or every step
+    in a mandatory zone) and whose last change is at least ``min_interval`` old."""
+    road, lc, mem = params.road, params.lane_change, state.lane_memory
+    due = decision_due(lc, state.time, params.dt, state.num_slots)
     if network.topology == "open":  # a vehicle that must leave its lane decides every step
         due |= _end_ratio(road, lc, state.lane, state.position) < 1.0
-    eligible = (state.active & mem.allowed & (state.time - mem.last_change >= lc.min_interval)
-                & due)
+    return (state.active & mem.allowed & (state.time - mem.last_change >= lc.min_interval)
+            & due)
+
+
+def _decide(accel_fn, network: Network, params, state: TrafficState, s: SortedLanes, eligible,
+            slot=None):
+    """New lanes (N,) and ``LaneMemory`` after the decisions of the slots ``slot`` ((K,),
+    ascending; ``num_slots`` marks an unused entry; None: every slot), which must include
+    every ``eligible`` one; ``s``: ``sort_lanes`` of ``state``."""
+    road, lc, mem, n = params.road, params.lane_change, state.lane_memory, state.num_slots
+    d = Deciders.of(state, slot)
+    nb = find_neighbours(network, road, state, slot, s)
+    margin, ok = _gains(accel_fn, network, params, state, d, nb)
+    margin = margin + jnp.stack([_urgency(network, road, lc, d, o) for o in (-1, 1)])
+    eligible = pick(eligible, slot) & (d.slot < n)
     right_ok, left_ok = ok[0] & eligible & (margin[0] > 0.0), ok[1] & eligible & (margin[1] > 0.0)
     go_left = left_ok & (~right_ok | (margin[1] >= margin[0]))
     go = go_left | right_ok
@@ -227,24 +310,29 @@ def change_lanes(accel_fn, network: Network, params, state: TrafficState) -> Tra
     best = jnp.where(go_left, margin[1], margin[0])
     # the gap is named by its leader (a slot lies in one lane), or by the target lane if none
     leader = jnp.where(go_left, nb.leader[2], nb.leader[0])
-    target = jnp.clip(state.lane + row - 1, 0, network.num_lanes - 1)
+    target = jnp.clip(d.lane + row - 1, 0, network.num_lanes - 1)
     gap_id = jnp.where(leader == NO_LEADER, n + target, leader)
-    go = go & _wins(gap_id, best, go, n + network.num_lanes)
-    lane = jnp.where(go, state.lane + row - 1, state.lane).astype(state.lane.dtype)
-    memory = mem.replace(last_change=jnp.where(go, state.time, mem.last_change),
-                         count=mem.count + jnp.sum(go, dtype=jnp.int32))
-    return state.replace(lane=jax.lax.stop_gradient(lane), lane_memory=memory)
+    go = go & _wins(gap_id, best, go, n + network.num_lanes, d.slot)
+    new_lane = (d.lane + row - 1).astype(state.lane.dtype)
+    if slot is None:
+        lane = jnp.where(go, new_lane, state.lane)
+        last_change = jnp.where(go, state.time, mem.last_change)
+    else:  # scatter the changes back; the other entries are dropped
+        changed = jnp.where(go, d.slot, n)
+        lane = state.lane.at[changed].set(new_lane, mode="drop")
+        last_change = mem.last_change.at[changed].set(state.time, mode="drop")
+    return lane, mem.replace(last_change=last_change,
+                             count=mem.count + jnp.sum(go, dtype=jnp.int32))
 
 
-def _wins(group, score, member, num_groups: int):
-    """(N,) bool: members with the highest ``score`` of their ``group`` (ties: highest slot)."""
-    slot = jnp.arange(score.shape[0])
+def _wins(group, score, member, num_groups: int, slot):
+    """(K,) bool: members with the highest ``score`` of their ``group`` (ties: highest
+    ``slot``, the members' slots)."""
     score = jnp.where(member, score, -jnp.inf)
     best = jnp.full(num_groups, -jnp.inf).at[group].max(score)
     top = member & (score >= best[group])
     first = jnp.full(num_groups, -1).at[group].max(jnp.where(top, slot, -1))
     return top & (slot == first[group])
-
 
 
 def yield_to_mergers(network: Network, params, state: TrafficState):

@@ -57,8 +57,9 @@ class SortedLanes:
 
 @struct.dataclass
 class Neighbours:
-    """Per row (``OFFSETS``: right, own, left lane) and slot, arrays (3, N): the leader's and the
-    follower's slot (``NO_LEADER`` if none), bumper-to-bumper gap (m) and speed (m/s)."""
+    """Per row (``OFFSETS``: right, own, left lane) and searched slot, arrays (3, K) (K = N
+    when every slot is searched): the leader's and the follower's slot (``NO_LEADER`` if
+    none), bumper-to-bumper gap (m) and speed (m/s)."""
 
     leader: jnp.ndarray
     leader_gap: jnp.ndarray
@@ -115,24 +116,39 @@ def _resolve(network: Network, s: SortedLanes, lane, rank, lead: bool):
     return jnp.where(inside, slot, NO_LEADER)
 
 
-def _leader_gap(network: Network, road: RoadParams, state: TrafficState, leader):
-    """Gap (m) to ``leader`` (slots or ``NO_LEADER``) and its speed (m/s), (N,) each."""
-    x, length = state.position, state.length
+def pick(values, slot):
+    """``values`` (N, ...) of the slots ``slot`` ((K,) indices, clamped to the last slot), or all
+    of them when ``slot`` is None (then nothing is gathered)."""
+    return values if slot is None else values[jnp.minimum(slot, values.shape[0] - 1)]
+
+
+def _me(state: TrafficState, slot):
+    """The slots searched: ``slot``, or all (N,) when None."""
+    return jnp.arange(state.num_slots) if slot is None else slot
+
+
+def _leader_gap(network: Network, road: RoadParams, state: TrafficState, leader, slot=None):
+    """Gap (m) from the slots ``slot`` (None: all) to their ``leader`` (slots or
+    ``NO_LEADER``) and its speed (m/s), (K,) each."""
+    x, length = pick(state.position, slot), pick(state.length, slot)
     lx, ll = state.position[leader], state.length[leader]
     if network.topology == "ring":
-        gap = jnp.where(leader == jnp.arange(state.num_slots), road.length - length,
+        gap = jnp.where(leader == _me(state, slot), road.length - length,
                         jnp.mod(lx - x, road.length) - ll)
     else:
         gap = lx - ll - x
     has = leader != NO_LEADER
-    return jnp.where(has, gap, FREE_GAP), jnp.where(has, state.speed[leader], state.speed)
+    return (jnp.where(has, gap, FREE_GAP),
+            jnp.where(has, state.speed[leader], pick(state.speed, slot)))
 
 
-def _follower_gap(network: Network, road: RoadParams, state: TrafficState, follower):
-    """Gap (m) from ``follower`` (slots or ``NO_LEADER``) and its speed (m/s), (N,) each."""
-    x, length, fx = state.position, state.length, state.position[follower]
+def _follower_gap(network: Network, road: RoadParams, state: TrafficState, follower, slot=None):
+    """Gap (m) from ``follower`` (slots or ``NO_LEADER``) to the slots ``slot`` (None: all) and
+    its speed (m/s), (K,) each."""
+    x, length = pick(state.position, slot), pick(state.length, slot)
+    fx = state.position[follower]
     if network.topology == "ring":
-        gap = jnp.where(follower == jnp.arange(state.num_slots), road.length - length,
+        gap = jnp.where(follower == _me(state, slot), road.length - length,
                         jnp.mod(x - fx, road.length) - length)
     else:
         gap = x - length - fx
@@ -140,37 +156,42 @@ def _follower_gap(network: Network, road: RoadParams, state: TrafficState, follo
     return jnp.where(has, gap, FREE_GAP), jnp.where(has, state.speed[follower], 0.0)
 
 
-def own_lane(network: Network, state: TrafficState, s: SortedLanes):
-    """Leader and follower slots in each vehicle's own lane: two arrays (N,)."""
+def own_lane(network: Network, state: TrafficState, s: SortedLanes, slot=None):
+    """Leader and follower slots in the own lane of the slots ``slot`` (None: all): (K,) each."""
     lane = jnp.clip(jnp.where(state.active, state.lane, 0), 0, network.num_lanes - 1)
-    leader = _resolve(network, s, lane, s.rank + 1, lead=True)
-    follower = _resolve(network, s, lane, s.rank - 1, lead=False)
+    lane, rank = pick(lane, slot), pick(s.rank, slot)
+    leader = _resolve(network, s, lane, rank + 1, lead=True)
+    follower = _resolve(network, s, lane, rank - 1, lead=False)
     return leader, follower
 
 
-def other_lane(network: Network, s: SortedLanes, state: TrafficState, offset: int):
-    """Leader and follower slots in the lane ``offset`` to the left (+) / right (-): (N,) each,
-    ``NO_LEADER`` where that lane does not exist."""
-    target = state.lane + offset
+def other_lane(network: Network, s: SortedLanes, state: TrafficState, offset: int, slot=None):
+    """Leader and follower slots of the slots ``slot`` (None: all) in the lane ``offset`` to
+    the left (+) / right (-): (K,) each, ``NO_LEADER`` where that lane does not exist."""
+    target = pick(state.lane, slot) + offset
     valid = (target >= 0) & (target < network.num_lanes)
     k = jnp.clip(target, 0, network.num_lanes - 1)
-    j = s.first[k] + s.behind[s.upper, k]  # the first of lane k ahead, in (lane, position) order
+    # the first of lane k ahead, in (lane, position) order
+    j = s.first[k] + s.behind[pick(s.upper, slot), k]
     leader = _resolve(network, s, k, j, lead=True)
     follower = _resolve(network, s, k, j - 1, lead=False)
     return jnp.where(valid, leader, NO_LEADER), jnp.where(valid, follower, NO_LEADER)
 
 
-def find_neighbours(network: Network, road: RoadParams, state: TrafficState) -> Neighbours:
-    """Leaders and followers of every slot in the lanes right of, at and left of its own."""
-    s = sort_lanes(network.num_lanes, state)
+def find_neighbours(network: Network, road: RoadParams, state: TrafficState, slot=None,
+                    sorted_lanes: SortedLanes | None = None) -> Neighbours:
+    """Leaders and followers, in the lanes right of, at and left of their own, of the slots
+    ``slot`` ((K,) indices; None: every slot, K = N); ``sorted_lanes``: ``sort_lanes`` of
+    ``state`` where the caller has it already."""
+    s = sort_lanes(network.num_lanes, state) if sorted_lanes is None else sorted_lanes
     rows = []
     for offset in OFFSETS:
         if offset == 0:
-            leader, follower = own_lane(network, state, s)
+            leader, follower = own_lane(network, state, s, slot)
         else:
-            leader, follower = other_lane(network, s, state, offset)
-        rows.append((leader, follower, *_leader_gap(network, road, state, leader),
-                     *_follower_gap(network, road, state, follower)))
+            leader, follower = other_lane(network, s, state, offset, slot)
+        rows.append((leader, follower, *_leader_gap(network, road, state, leader, slot),
+                     *_follower_gap(network, road, state, follower, slot)))
     leader, follower, lg, lv, fg, fv = (jnp.stack(r) for r in zip(*rows, strict=True))
     return Neighbours(leader, lg, lv, follower, fg, fv)
 

@@ -90,6 +90,10 @@ class Simulator:
     - ``merge_courtesy``: on multi-lane open roads with lane changes, followers yield to
       mergers (``lane_change.yield_to_mergers``, one more neighbour search per step); a road
       on which no lane ends early has no mergers and can turn it off.
+    - ``lane_change_capacity``: evaluate MOBIL for at most this many slots per step, those whose
+      decision is due (``lane_change.change_lanes``; all of them in a step with more); None:
+      every slot. The results are the same; a capacity near the due count
+      (``lane_change.decision_capacity``) makes the step faster.
     """
 
     network: Network
@@ -103,6 +107,7 @@ class Simulator:
     pi_history_steps: int = 380
     lane_changes: bool = True
     merge_courtesy: bool = True
+    lane_change_capacity: int | None = None
 
     def __post_init__(self):
         if self.human_model not in models.HUMAN_MODELS:
@@ -121,6 +126,10 @@ class Simulator:
             raise fail("noise_form", self.noise_form, f"one of {list(typing.get_args(NoiseForm))}")
         if not (isinstance(self.pi_history_steps, int) and self.pi_history_steps >= 1):
             raise fail("pi_history_steps", self.pi_history_steps, "an integer >= 1")
+        if self.lane_change_capacity is not None and not (
+                isinstance(self.lane_change_capacity, int) and self.lane_change_capacity >= 1):
+            raise fail("lane_change_capacity", self.lane_change_capacity,
+                       "None or an integer >= 1")
 
     def replace(self, **changes) -> Simulator:
         return dataclasses.replace(self, **changes)
@@ -171,7 +180,8 @@ class Simulator:
         else:
             state = apply_boundaries(self.network, params, state, av_id)
         if self.network.num_lanes > 1 and self.lane_changes:
-            state = lane_change.change_lanes(self.accel_fn, self.network, params, state)
+            state = lane_change.change_lanes(self.accel_fn, self.network, params, state,
+                                             self.lane_change_capacity)
         return update_leaders(self.network, params.road, state)
 
 
