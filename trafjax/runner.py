@@ -144,6 +144,8 @@ def build(experiment: Experiment, seed: int = 0, prepare: bool = True) -> Run:
     if experiment.algorithm == "hierarchy" and config.frozen_worker:  # worker transfer
         inputs["frozen_worker"] = load_frozen_worker(config.frozen_worker,
                                                      config.frozen_worker_seed)
+    if experiment.algorithm == "trpo" and config.init_policy:  # warm start (Ch. 7.3.2)
+        inputs["initial_policy"] = load_final_policy(config.init_policy, config.init_policy_seed)
     trainer = algorithm_module(experiment.algorithm).make_train(config, env, env_params, **inputs)
     return Run(experiment, env, env_params, trainer, seed)
 
@@ -160,6 +162,20 @@ def load_frozen_worker(run_dir: str | Path, seed: int):
                          f"({run.num_seeds} seeds)")
     states = restore_final_states(run, run_dir)
     return jax.tree.map(lambda x: np.asarray(x[seed]), (states.worker, states.worker_stats))
+
+
+def load_final_policy(run_dir: str | Path, seed: int):
+    """(policy params, observation statistics) of seed ``seed`` of the TRPO run in
+    ``run_dir`` at its last checkpoint (host arrays), for a TRPO ``init_policy``."""
+    run = load_run(run_dir)
+    if run.experiment.algorithm != "trpo":
+        raise ValueError(f"init_policy {run_dir} is a {run.experiment.algorithm} run, not a "
+                         "trpo run")
+    if not 0 <= seed < run.num_seeds:
+        raise ValueError(f"init_policy_seed {seed} is not a seed of {run_dir} "
+                         f"({run.num_seeds} seeds)")
+    states = restore_final_states(run, run_dir)
+    return jax.tree.map(lambda x: np.asarray(x[seed]), (states.policy, states.obs_stats))
 
 
 def read_config(run_dir: str | Path) -> tuple[Experiment, int]:

@@ -42,6 +42,7 @@ from trafjax.validation import (
     FINITE,
     FRACTION,
     NON_NEGATIVE,
+    NON_NEGATIVE_INT,
     POSITIVE,
     POSITIVE_INT,
     Range,
@@ -82,6 +83,8 @@ class TRPOConfig(RolloutBudget):
     value_epochs: int = checked(5, POSITIVE_INT)
     value_minibatches: int = checked(8, POSITIVE_INT)
     normalize_obs: bool = False
+    init_policy: str = ""  # a TRPO run folder: start from its final policy (Ch. 7.3.2's transfer)
+    init_policy_seed: int = checked(0, NON_NEGATIVE_INT)  # which of that run's seeds
 
     def check(self) -> None:
         super().check()
@@ -220,8 +223,21 @@ def explained_variance(pred, targets):
     return 1.0 - jnp.var(targets - pred) / (jnp.var(targets) + 1e-8)
 
 
-def make_train(config: TRPOConfig, env, env_params) -> Trainer:
+def check_same_shapes(given, expected) -> None:
+    """Raise ``ValueError`` unless the pytrees ``given`` and ``expected`` have the same
+    structure and leaf shapes (a warm-start policy of another task)."""
+    shapes = [jax.tree.map(jnp.shape, t) for t in (given, expected)]
+    if jax.tree.structure(given) != jax.tree.structure(expected) or shapes[0] != shapes[1]:
+        raise ValueError("the initial policy does not fit this task (different observation or "
+                         "action sizes, or hidden layers)")
+
+
+def make_train(config: TRPOConfig, env, env_params, initial_policy=None) -> Trainer:
     """The TRPO ``Trainer`` of ``env`` (a single, unbatched env with a Box action space).
+
+    ``initial_policy``: (policy params, ``RunningStats``) to start every seed from (a warm
+    start, ``config.init_policy``; the runner loads it), instead of a fresh policy; its shapes
+    must be this task's (``ValueError`` otherwise).
 
     Metrics per iteration: ``env_steps``, ``mean_return`` (of the episodes that ended, NaN if
     none), ``surrogate_improvement`` (in standardised-advantage units), ``kl`` (mean KL of the
@@ -249,11 +265,16 @@ def make_train(config: TRPOConfig, env, env_params) -> Trainer:
         params["params"]["log_std"] = jnp.full((act_dim,), init_log_std)
         return params
 
+    if initial_policy is not None:
+        check_same_shapes(initial_policy, (init_policy(jax.random.PRNGKey(0), 0.0),
+                                           RunningStats.create(obs_dim)))
+
     def init(key, hparams):
         k_pi, k_b, k_env, key = jax.random.split(key, 4)
         obs, env_state = venv.reset(k_env, env_params)
-        return TRPOState(init_policy(k_pi, hparams["init_log_std"]), baseline.init(k_b, obs_dim),
-                         RunningStats.create(obs_dim), env_state, obs,
+        pi, stats = ((init_policy(k_pi, hparams["init_log_std"]), RunningStats.create(obs_dim))
+                     if initial_policy is None else jax.tree.map(jnp.asarray, initial_policy))
+        return TRPOState(pi, baseline.init(k_b, obs_dim), stats, env_state, obs,
                          jnp.zeros((config.num_envs,), jnp.int32), key,
                          jnp.zeros((), jnp.int32), hparams)
 
