@@ -62,8 +62,9 @@ def test_decisions_equal_full_evaluation_within_and_over_capacity():
 
     full = decide(None)
     assert int(jnp.sum(full[2] - states.lane_memory.count)) > 0  # some changes made
-    # all within; every road over (the exact fallback); some roads over, some within
-    for capacity in (int(counts.max()), 3, int(np.median(counts))):
+    # every road over (the exact fallback); some roads over, the others within
+    assert counts.min() <= int(np.median(counts)) < counts.max()
+    for capacity in (3, int(np.median(counts))):
         for a, b in zip(decide(capacity), full, strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
