@@ -150,32 +150,34 @@ def build(experiment: Experiment, seed: int = 0, prepare: bool = True) -> Run:
     return Run(experiment, env, env_params, trainer, seed)
 
 
+def final_state_of_seed(run_dir: str | Path, seed: int, algorithm: str, option: str, select):
+    """``select(final states)`` of seed ``seed`` of the ``algorithm`` run in ``run_dir`` at its
+    last checkpoint, as host arrays: what a config ``option`` (a run folder, with
+    ``<option>_seed``) starts from. A run of another algorithm or a missing seed is a
+    ``ValueError`` naming the option."""
+    run = load_run(run_dir)
+    if run.experiment.algorithm != algorithm:
+        raise ValueError(f"{option} {run_dir} is a {run.experiment.algorithm} run, not a "
+                         f"{algorithm} run")
+    if not 0 <= seed < run.num_seeds:
+        raise ValueError(f"{option}_seed {seed} is not a seed of {run_dir} "
+                         f"({run.num_seeds} seeds)")
+    picked = select(restore_final_states(run, run_dir))
+    return jax.tree.map(lambda x: np.asarray(x[seed]), picked)
+
+
 def load_frozen_worker(run_dir: str | Path, seed: int):
     """The final worker (``TD3Learner``) and worker observation statistics of seed ``seed`` of
     the hierarchy run in ``run_dir`` (host arrays), for a hierarchy's ``frozen_worker``."""
-    run = load_run(run_dir)
-    if run.experiment.algorithm != "hierarchy":
-        raise ValueError(f"frozen_worker {run_dir} is a {run.experiment.algorithm} run, not a "
-                         "hierarchy run")
-    if not 0 <= seed < run.num_seeds:
-        raise ValueError(f"frozen_worker_seed {seed} is not a seed of {run_dir} "
-                         f"({run.num_seeds} seeds)")
-    states = restore_final_states(run, run_dir)
-    return jax.tree.map(lambda x: np.asarray(x[seed]), (states.worker, states.worker_stats))
+    return final_state_of_seed(run_dir, seed, "hierarchy", "frozen_worker",
+                               lambda states: (states.worker, states.worker_stats))
 
 
 def load_final_policy(run_dir: str | Path, seed: int):
     """(policy params, observation statistics) of seed ``seed`` of the TRPO run in
     ``run_dir`` at its last checkpoint (host arrays), for a TRPO ``init_policy``."""
-    run = load_run(run_dir)
-    if run.experiment.algorithm != "trpo":
-        raise ValueError(f"init_policy {run_dir} is a {run.experiment.algorithm} run, not a "
-                         "trpo run")
-    if not 0 <= seed < run.num_seeds:
-        raise ValueError(f"init_policy_seed {seed} is not a seed of {run_dir} "
-                         f"({run.num_seeds} seeds)")
-    states = restore_final_states(run, run_dir)
-    return jax.tree.map(lambda x: np.asarray(x[seed]), (states.policy, states.obs_stats))
+    return final_state_of_seed(run_dir, seed, "trpo", "init_policy",
+                               lambda states: (states.policy, states.obs_stats))
 
 
 def read_config(run_dir: str | Path) -> tuple[Experiment, int]:
