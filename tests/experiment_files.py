@@ -38,3 +38,17 @@ critic_hidden = [8]
 """
 """CHER with (8,) networks, 240 env steps: format ``env``, ``seeds`` and extra ``env_options``
 lines."""
+
+TINY_TRPO_RING = """
+algorithm = "trpo"
+env = "ring-v0"
+seeds = 2
+[env_options]
+warmup_steps = 10
+horizon = 40
+[config]
+total_steps = 80
+num_envs = 2
+num_steps = 20
+policy_hidden = [8]
+"""

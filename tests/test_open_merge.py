@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from experiment_files import TINY_TRPO_RING
 from gymnasium.utils.env_checker import check_env
 
 from trafjax import experiments, runner
@@ -18,19 +19,6 @@ from trafjax.sim.state import AV, NO_LEADER
 
 MERGE_SHORT = {"horizon": 30, "warmup_steps": 400}  # 80 s of warm-up: AVs are on the road
 RING_SHORT = {"horizon": 40, "warmup_steps": 100}
-TINY_TRPO_RING = """
-algorithm = "trpo"
-env = "ring-v0"
-seeds = 2
-[env_options]
-warmup_steps = 10
-horizon = 40
-[config]
-total_steps = 80
-num_envs = 2
-num_steps = 20
-policy_hidden = [8]
-"""
 
 
 def rollout(env, params, action):
