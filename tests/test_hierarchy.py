@@ -122,15 +122,22 @@ def test_policy_holds_the_managers_goal_for_a_meta_period():
     env = GoalPointMass(horizon=30)
     params = env.default_params()
     trainer = make_train(HierarchyConfig(**TINY), env, params)
-    state = trainer.init(jax.random.PRNGKey(1), trainer.default_hparams)
-    policy = with_memory(trainer.policy(state))
-    obs, env_state = env.reset(jax.random.PRNGKey(2), params)
-    memory, held = policy.init(obs), []
-    for _ in range(25):
-        action, memory = policy.step(memory, obs)
-        obs, env_state, *_ = env.step(jax.random.PRNGKey(3), env_state, action, params)
-        held.append(float(memory[0][0]))
-    held = np.array(held)
+
+    @jax.jit
+    def held_goals(key):  # one compiled program (op-by-op, the 25 steps took most of a minute)
+        state = trainer.init(key, trainer.default_hparams)
+        policy = with_memory(trainer.policy(state))
+        obs, env_state = env.reset(jax.random.PRNGKey(2), params)
+
+        def body(carry, _):
+            obs, env_state, memory = carry
+            action, memory = policy.step(memory, obs)
+            obs, env_state, *_ = env.step(jax.random.PRNGKey(3), env_state, action, params)
+            return (obs, env_state, memory), memory[0][0]
+
+        return jax.lax.scan(body, (obs, env_state, policy.init(obs)), None, length=25)[1]
+
+    held = np.asarray(held_goals(jax.random.PRNGKey(1)))
     assert np.all(held[1:10] == held[0]) and np.all(held[11:20] == held[10])
     assert held[10] != held[0] and held[20] != held[10]  # x moved: the manager's goal changed
 
