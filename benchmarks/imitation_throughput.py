@@ -21,15 +21,13 @@ import time
 import jax
 
 from trafjax import experiments, runner
-from trafjax.envs.base import SYNC_AXIS
 
 
 def time_iteration(run: runner.Run) -> dict:
     """Compile and run one iteration of every seed twice: -> compile time, run time, env
     steps/s of the second call."""
     trainer = run.trainer
-    chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, 1), axis_name=SYNC_AXIS),
-                    donate_argnums=0)
+    chunk = runner.make_chunk(trainer, 1, run.num_seeds, max_devices=1)
     states = run.init_states()
     jax.block_until_ready(states)
     times = []

@@ -4,8 +4,8 @@
 
 For each ``<algo>_ring`` experiment at its shipped config it times compiled chunks of
 iterations for 1 and for 4 vmapped seeds (the runner's exact chunk function: vmapped over
-``SYNC_AXIS`` with the state donated), reporting compile time apart. With ``--json`` it prints
-{"env_steps_per_s": {algo: 1-seed figure}, "rows": [...]}.
+``SYNC_AXIS`` with the state donated, on one device), reporting compile time apart. With
+``--json`` it prints {"env_steps_per_s": {algo: 1-seed figure}, "rows": [...]}.
 """
 
 from __future__ import annotations
@@ -18,18 +18,17 @@ import time
 import jax
 
 from trafjax import experiments, runner
-from trafjax.envs.base import SYNC_AXIS
 
 ITERATIONS = {"ppo": 4, "trpo": 1, "td3": 2, "es": 1, "ars": 1}  # per timed chunk
 OVERRIDES = {"td3": ["random_steps=0"]}  # time TD3's learning phase, not its random warm-up
 
 
-def time_chunk(run: runner.Run, iterations: int) -> dict:
-    """Compile and run the runner's chunk function (``iterations`` iterations, vmapped over
-    ``SYNC_AXIS``, state donated) twice: -> compile time, run time and env steps of one chunk."""
+def time_chunk(run: runner.Run, iterations: int, max_devices: int | None = 1) -> dict:
+    """Compile and run the runner's chunk function (``runner.make_chunk``: ``iterations``
+    iterations, vmapped over ``SYNC_AXIS``, split over at most ``max_devices`` host devices,
+    state donated) twice: -> compile time, run time and env steps of one chunk."""
     trainer = run.trainer
-    chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, iterations), axis_name=SYNC_AXIS),
-                    donate_argnums=0)
+    chunk = runner.make_chunk(trainer, iterations, run.num_seeds, max_devices)
     states = run.init_states()
     t0 = time.perf_counter()
     states, m = chunk(states)

@@ -2,6 +2,8 @@
 seeds, a compiled evaluation of every seed's deterministic policy after each chunk, a progress
 bar, ``metrics.csv``, orbax checkpoints, resume, and plots at the end.
 
+The replicas (seeds, or cells x seeds) are vmapped, and split over XLA host devices when the
+process has several (``trafjax.replicas``; ``python -m trafjax.train --devices D``).
 The host sees the run only between chunks; inside a chunk everything (env steps, buffer writes,
 updates) is one XLA program. Chunking does not change the result: a run resumed from a checkpoint
 ends exactly where an uninterrupted run from the same seed does. ``train_cells`` runs the same
@@ -37,6 +39,7 @@ from trafjax.envs.traffic import fixed_horizon
 from trafjax.experiments import Experiment, algorithm_module, from_dict
 from trafjax.fileio import write_text_atomic
 from trafjax.guards import Interrupted, NonFiniteError, stop_requests
+from trafjax.replicas import over_replicas
 from trafjax.rl.trainer import Trainer, policy_episode
 from trafjax.runfolder import (
     Cell,
@@ -223,9 +226,19 @@ def chunk_length(num_iterations: int) -> int:
     return min(divisors, key=lambda d: abs(math.log(d / target)))
 
 
-def make_evaluator(run: Run):
-    """Compiled periodic evaluation: one episode of each seed's deterministic policy, vmapped
-    over seeds -> (seeds,) returns. None for envs without a fixed ``horizon``."""
+def make_chunk(trainer: Trainer, length: int, num_replicas: int,
+               max_devices: int | None = None):
+    """The compiled chunk: ``length`` iterations of every replica (seeds, or cells x seeds),
+    vmapped and split over the host devices (``replicas.over_replicas``, at most
+    ``max_devices``), the states donated; ``(states,) -> (states, metrics)``."""
+    return over_replicas(lambda s: trainer.run(s, length), num_replicas, donate=True,
+                         max_devices=max_devices)
+
+
+def make_evaluator(run: Run, num_replicas: int | None = None):
+    """Compiled periodic evaluation: one episode of each replica's deterministic policy (the
+    run's seeds unless ``num_replicas`` is given), vmapped over replicas and split over the host
+    devices as the chunk is -> (replicas,) returns. None for envs without a fixed ``horizon``."""
     env, params, horizon = run.env, run.env_params, fixed_horizon(run.env)
     if horizon is None:
         return None
@@ -235,7 +248,7 @@ def make_evaluator(run: Run):
                                     lambda step: jnp.where(step.alive, step.reward, 0.0))
         return jnp.sum(rewards)
 
-    return jax.jit(jax.vmap(episode, in_axes=(0, None)))
+    return over_replicas(episode, run.num_seeds if num_replicas is None else num_replicas)
 
 
 def start_fresh(run: Run, run_dir: Path, overwrite: bool, states=None):
@@ -358,10 +371,9 @@ def train_cells(cells: list[Cell], request: dict, bar, checkpoint_every: int = 5
         raise ValueError("cells trained together share the seed and the chunk they start at")
     trainer = run.trainer
     length = chunk_length(trainer.num_iterations)
-    chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, length), axis_name=SYNC_AXIS),
-                    donate_argnums=0)
-    evaluate = make_evaluator(run)
     states, bounds = stack_cells(cells)
+    chunk = make_chunk(trainer, length, bounds[-1][1])
+    evaluate = make_evaluator(run, bounds[-1][1])
     steps = length * trainer.steps_per_iteration
     t0, last_return = time.perf_counter(), float("nan")
     for c in range(start, trainer.num_iterations // length):
