@@ -5,7 +5,7 @@ At the sizes of this project's learners (batch 128, 256 units) XLA:CPU runs each
 thread and the ops of one update depend on each other, so a vmapped stack of seeds keeps one
 core busy and the second nearly idle. Split over host devices (``set_host_devices``, one XLA
 thread each), the replicas of each device run at the same time: three CHER seeds on three host
-devices of a 2-core machine train about 1.4x as fast as the same seeds vmapped on one
+devices of a 2-core machine train about 1.5x as fast as the same seeds vmapped on one
 (``docs/results.md``, "Throughput of the hierarchy").
 
 Each device vmaps its own block of replicas, so ``any_across_replicas`` (the predicate that keeps

@@ -9,9 +9,9 @@ Writes a run folder: ``config.json``, ``metrics.csv`` (one row per iteration and
 traffic envs, ``timespace.png`` of the trained policy. ``--resume DIR`` continues an interrupted
 run from its last checkpoint, as it was configured, and ends exactly where the uninterrupted run
 would; ``--fallback`` resumes from the newest intact checkpoint when the last one is damaged.
-``--devices D`` splits the vmapped seeds over D XLA host devices (D must divide the seeds to be
-used; e.g. ``--seeds 3 --devices 3`` on 2 cores trains the hierarchy about 1.4x as fast): a run
-is reproducible for a given D, and a resume is bit-identical with the same D.
+``--devices D`` splits the vmapped seeds over D XLA host devices (over the largest divisor of
+the seeds that is at most D; e.g. ``--seeds 3 --devices 3`` on 2 cores trains the hierarchy about
+1.5x as fast): a run is reproducible for a given D, and a resume is bit-identical with the same D.
 
 A folder that is not empty is never written into unless ``--overwrite`` (which removes only a
 run's own files). Ctrl-C or SIGTERM stops at the next chunk boundary with a checkpoint (exit
@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "is damaged")
     p.add_argument("--devices", type=int, default=1, metavar="D",
                    help="split the seeds over D XLA host devices (default 1: all vmapped on "
-                        "one); used when D divides the number of seeds")
+                        "one); over fewer when D does not divide the number of seeds")
     p.add_argument("--compile-cache", default=None, metavar="DIR|off",
                    help="persistent compilation cache folder, or off (default: "
                         f"${compile_cache.ENV_VAR}, else ~/.cache/trafjax/jax)")
