@@ -3,6 +3,7 @@ AVs, beside the thesis's numbers, and time-space diagrams.
 
     python benchmarks/open_merge_table.py [--seeds 4] [--runs DIR,...]
         [--human dt0.2,dt0.5,unscaled] [--figures docs/figures/open_merge] [--json]
+        [--curves DIR,...]
 
 Rows: the all-human merge (every AV driving as a human, ``controller="human"``; ``--human``
 also at the merge benchmark's dt 0.5 x 2 steps, or with the 2018 papers' unscaled noise, to
@@ -13,7 +14,9 @@ open merge at the run's penetration). Per row, mean +- std over ``--seeds`` epis
 episode, after the env's warm-up), the mean speed of all vehicles (m/s), the share of
 vehicle-seconds on the main road below 5 m/s (the stop-and-go waves), the env's return, and
 the vehicles waiting to enter at the end. A time-space diagram of seed 0 of each row goes to
-``--figures``.
+``--figures``. ``--curves`` draws the learning curves of run folders (mean and min-max band over
+seeds) on one axis, ``transfer_curves.png`` (thesis Fig. 7.5: the merge trained from scratch
+against the merge warm-started from the ring policy).
 """
 
 from __future__ import annotations
@@ -27,8 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from trafjax import compile_cache, runner
+from trafjax import compile_cache, runfolder, runner
 from trafjax.envs import make
+from trafjax.fileio import save_figure
 from trafjax.rl.trainer import policy_episode
 from trafjax.sim import plot
 
@@ -120,6 +124,18 @@ def run_rows(run_dirs: list[str]):
                runner.final_policy(run, states))
 
 
+def transfer_curves(run_dirs: list[str], path: Path) -> None:
+    """The runs' training returns against env steps on one axis (Fig. 7.5)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=120)
+    for run_dir in run_dirs:
+        runfolder.learning_curve(run_dir, ax=ax, label=Path(run_dir).name)
+    ax.set_title("open-merge-v0: TRPO from scratch and warm-started")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -129,9 +145,13 @@ def main(argv=None) -> int:
                    help=f"all-human rows, comma-separated, of {', '.join(HUMAN_VARIANTS)} "
                         "(empty: none)")
     p.add_argument("--figures", type=Path, default=Path("docs/figures/open_merge"))
+    p.add_argument("--curves", default="",
+                   help="run folders (comma-separated) whose learning curves share one plot")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     args.figures.mkdir(parents=True, exist_ok=True)
+    if args.curves:
+        transfer_curves(args.curves.split(","), args.figures / "transfer_curves.png")
     compile_cache.enable(None)
     rows = list(human_rows([h for h in args.human.split(",") if h]))
     rows += list(run_rows([r for r in args.runs.split(",") if r]))
