@@ -25,15 +25,19 @@ from trafjax import experiments, guards, runner, train
 from trafjax.checkpoint import Checkpointer, CheckpointError, saved_steps
 
 RING = TINY_PPO_RING
-ITERATIONS = 30  # one iteration per chunk (as for any count up to ~37), checkpoints every 5
+ITERATIONS = 30  # one iteration per chunk (as for any count up to ~37), checkpoints every 5;
+# the signal tests' subprocesses are signalled after iteration 1: 29 iterations of window
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module", autouse=True)
-def compile_cache(tmp_path_factory):
+def compile_cache(jax_compilation_cache, tmp_path_factory):
     """One persistent compilation cache for this module's runs and subprocesses: every run
-    here compiles the same programs (chunks of one iteration; the learning rate is traced)."""
-    path = tmp_path_factory.mktemp("jax_cache")
+    here compiles the same programs (chunks of one iteration; the learning rate is traced).
+    It is the folder this process compiles into (conftest; JAX keeps the folder it opened
+    first), so that the subprocesses load the programs the finished run compiled; a fresh
+    folder when that cache is off. Every program is kept (no minimum compile time)."""
+    path = jax_compilation_cache or tmp_path_factory.mktemp("jax_cache")
     old = (jax.config.jax_compilation_cache_dir,
            jax.config.jax_persistent_cache_min_compile_time_secs)
     jax.config.update("jax_compilation_cache_dir", str(path))
@@ -43,9 +47,9 @@ def compile_cache(tmp_path_factory):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
 
 
-def ring_toml(folder: Path, iterations: int = ITERATIONS) -> Path:
+def ring_toml(folder: Path) -> Path:
     path = folder / "safe_ring.toml"
-    path.write_text(RING.format(total_steps=40 * iterations))
+    path.write_text(RING.format(total_steps=40 * ITERATIONS))
     return path
 
 
@@ -398,11 +402,10 @@ def interrupted_run(toml: Path, out: Path, signum: int, cache: Path) -> tuple[in
     return proc.returncode, err.strip().splitlines()
 
 
-SIGNAL_ITERATIONS = 47  # a prime: one iteration per chunk, a longer window for the signal
-
-
-def test_sigint_then_resume_ends_bit_identical(tmp_path, compile_cache, capsys):
-    toml = ring_toml(tmp_path, SIGNAL_ITERATIONS)
+def test_sigint_then_resume_ends_bit_identical(finished, tmp_path, compile_cache, capsys):
+    """The subprocess trains the finished run's experiment (the signal comes after its first of
+    ``ITERATIONS`` iterations); resumed, it ends as the finished run ended."""
+    toml, full_dir, full_states = finished
     out = tmp_path / "cut"
     status, err = interrupted_run(toml, out, signal.SIGINT, compile_cache)
     assert status == 130, err
@@ -411,20 +414,17 @@ def test_sigint_then_resume_ends_bit_identical(tmp_path, compile_cache, capsys):
                          r"python -m trafjax\.train --resume (.+)", err[0])
     assert match and Path(match.group(2)) == out, err
     stopped = int(match.group(1))
-    assert 1 <= stopped < SIGNAL_ITERATIONS and stopped in saved_steps(out)
+    assert 1 <= stopped < ITERATIONS and stopped in saved_steps(out)
     assert max(int(r["iteration"]) for r in rows_without_wall(out / "metrics.csv")) == stopped
     status, err = cli(capsys, "--resume", out)
     assert status == 0, err
-    _, full = runner.train(experiments.load(str(toml)), tmp_path / "full", progress=False)
-    assert_same_states(runner.restore_final_states(runner.load_run(out), out), full)
-    assert rows_without_wall(out / "metrics.csv") == rows_without_wall(
-        tmp_path / "full" / "metrics.csv")
+    assert_same_states(runner.restore_final_states(runner.load_run(out), out), full_states)
+    assert rows_without_wall(out / "metrics.csv") == rows_without_wall(full_dir / "metrics.csv")
 
 
-def test_sigterm_stops_at_a_checkpoint_with_143(tmp_path, compile_cache):
-    toml = ring_toml(tmp_path, SIGNAL_ITERATIONS)
+def test_sigterm_stops_at_a_checkpoint_with_143(finished, tmp_path, compile_cache):
     out = tmp_path / "cut"
-    status, err = interrupted_run(toml, out, signal.SIGTERM, compile_cache)
+    status, err = interrupted_run(finished[0], out, signal.SIGTERM, compile_cache)
     assert status == 143, err
     assert len(err) == 1 and err[0].startswith("interrupted at iteration "), err
     stopped = int(err[0].split()[3].rstrip(";"))
