@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from experiment_files import TINY_CHER
 
-from trafjax import experiments, replicas, runner
+from trafjax import experiments, grid, replicas, runner
 
 SPLIT_CHECKS = r"""
 import jax
@@ -84,3 +84,15 @@ def test_train_devices_flag_trains_as_one_device_does(tmp_path):
     assert bad.returncode == 2
     assert bad.stderr.strip() == "error: --devices 0: must be at least 1"
     assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("argv, line", [
+    (["--devices", "0"], "error: --devices 0: must be > 0"),
+    (["--devices", "2", "--backend", "ray"], "error: --devices goes with --backend local"),
+])
+def test_grid_devices_flag_misuse_is_one_line(tmp_path, capsys, argv, line):
+    out = tmp_path / "grid"
+    status = grid.main(["--exp", "ppo_ring", "--grid", "lr=1e-3,3e-4", *argv, "--out", str(out)])
+    assert status == 2
+    assert capsys.readouterr().err.strip() == line
+    assert not out.exists()

@@ -3,7 +3,8 @@
     python -m trafjax.grid --exp NAME --grid KEY=V1,V2,... [--grid ...] [--seeds N] [--seed S]
                            [--set key=value ...] [--out DIR] [--overwrite] [--block-size K]
                            [--backend local|ray] [--address HOST:PORT] [--task-cpus C]
-    python -m trafjax.grid --resume DIR [--backend ...]
+                           [--devices D]
+    python -m trafjax.grid --resume DIR [--backend ...] [--devices D]
 
 Every cell (one value of each ``--grid`` key) is one run folder, ``DIR/KEY=VALUE,...``, the run
 ``python -m trafjax.train --exp NAME --seeds N --seed S --set ... --set KEY=VALUE ...`` would
@@ -14,6 +15,8 @@ constant of the program (network sizes, ``num_envs``, ``env_options.*``, ``env_p
 program each, run in turn (``--backend local``) or as parallel Ray tasks (``--backend ray``:
 ``--address`` joins a cluster, otherwise a local Ray instance starts). ``--block-size K`` puts at
 most K cells in one program (blocks are the same on both backends, so are the numbers).
+``--devices D`` (local backend) splits each program's cells x seeds over D XLA host devices, as
+``train --devices`` does (the numbers then differ from one device's in the last float32 bits).
 
 The grid folder also holds ``grid.json`` (the grid, for ``--resume``), ``grid.csv`` and
 ``grid.md`` (final return per cell, mean and spread over seeds, wall time) and ``grid.png`` (a
@@ -37,7 +40,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from trafjax import compile_cache, experiments, grid_ray, runner
+from trafjax import compile_cache, experiments, grid_ray, replicas, runner
 from trafjax.checkpoint import CheckpointError
 from trafjax.fileio import write_text_atomic
 from trafjax.grid_plan import (
@@ -95,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --backend ray: the cluster to join (default: start a local one)")
     p.add_argument("--task-cpus", type=float, default=None, metavar="C",
                    help="with --backend ray: CPUs Ray reserves per task (default 1)")
+    p.add_argument("--devices", type=int, default=None, metavar="D",
+                   help="with --backend local: split each program's cells x seeds over D XLA "
+                        "host devices (as train --devices; default 1)")
     p.add_argument("--compile-cache", default=None, metavar="DIR|off",
                    help="persistent compilation cache folder, or off (default: "
                         f"${compile_cache.ENV_VAR}, else ~/.cache/trafjax/jax); Ray tasks use "
@@ -119,8 +125,10 @@ def misuse(args) -> str | None:
         return "give one or more --grid KEY=V1,V2,... (e.g. --grid lr=1e-4,3e-4)"
     if args.backend != "ray" and (args.address or args.task_cpus is not None):
         return "--address and --task-cpus go with --backend ray"
+    if args.backend == "ray" and args.devices is not None:
+        return "--devices goes with --backend local"
     for flag, value in (("--seeds", args.seeds), ("--block-size", args.block_size),
-                        ("--task-cpus", args.task_cpus)):
+                        ("--task-cpus", args.task_cpus), ("--devices", args.devices)):
         if value is not None and not value > 0:
             return f"{flag} {value}: must be > 0"
     if args.seed is not None and not 0 <= args.seed < runner.SEED_LIMIT:
@@ -208,6 +216,7 @@ def main(argv=None) -> int:
     problem = misuse(args)
     if problem is not None:
         return error(problem, 2)
+    replicas.set_host_devices(args.devices or 1)  # before the first JAX operation
     quiet_libraries()
     compile_cache.enable(args.compile_cache)
     try:
