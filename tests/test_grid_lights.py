@@ -166,7 +166,7 @@ def test_spaces_match_flow(grid0):
     assert env.action_space(params).shape == (9,)
     env1, params1 = make("grid1-v0")
     assert env1.observation_space(params1).shape == (915,)  # Flow's grid1: (915,)
-    obs, _ = env1.reset(jax.random.key(0), params1)
+    obs, _ = jax.jit(env1.reset)(jax.random.key(0), params1)  # op by op: 5x the CPU time
     assert obs.shape == (915,)
 
 
