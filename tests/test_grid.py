@@ -214,10 +214,11 @@ def test_a_grid_folder_is_never_mixed(local_grid, tiny, tmp_path, capsys):
 
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # Ray's fork + exec of its daemons
 def test_ray_backend_gives_the_local_numbers(local_grid, tiny, tmp_path, capsys):
-    """Each program is one Ray task on a local Ray instance of 2 CPUs; the cell folders come
-    back bit-identical to the local backend's."""
+    """Each program is one Ray task on a local Ray instance; the cell folders come back
+    bit-identical to the local backend's. One CPU: the two tasks run in turn in Ray's one
+    worker process, which pays Python's, JAX's and trafjax's start-up once."""
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+    ray.init(num_cpus=1, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
     try:
         status, _, err = run_grid(capsys, "--exp", tiny, *GRID, "--backend", "ray", "--out",
                                   tmp_path / "ray")
