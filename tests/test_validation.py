@@ -116,7 +116,7 @@ def test_ring_params_must_fit_the_vehicles():
 ])
 def test_a_nan_action_is_read_as_zero_and_counted(name, options):
     env, params = make(name, **options)
-    obs, state = env.reset(jax.random.PRNGKey(0), params)
+    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)  # op by op costs more CPU
     step = jax.jit(env.step)
     shape = env.action_space(params).shape
     nan = jnp.full(shape, jnp.nan)
@@ -135,7 +135,7 @@ def test_a_nan_action_is_read_as_zero_and_counted(name, options):
 @pytest.mark.parametrize("name", ["ring-v0", "ring-hrl-v0"])
 def test_a_non_finite_traffic_state_terminates_with_zero_obs_and_reward(name):
     env, params = make(name, **SHORT)
-    _, state = env.reset(jax.random.PRNGKey(0), params)
+    _, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
     poisoned = state.replace(traffic=state.traffic.replace(
         speed=state.traffic.speed.at[3].set(jnp.nan)))
     shape = env.action_space(params).shape
