@@ -1,5 +1,7 @@
 """Training runs: experiment loading and --set checking, the CLI's errors, checkpoints, resume."""
 
+import contextlib
+import io
 import json
 
 import jax
@@ -84,17 +86,27 @@ def test_cli_run_folder(tiny, tmp_path, capsys):
     assert all(np.isfinite(r) for r in summary["final_eval_return"])
 
 
-HIERARCHY_HIGHWAY = TINY_CHER.format(env="highway-hrl-v0", seeds=1, env_options="num_slots = 40")
+HIERARCHY_HIGHWAY = TINY_CHER.format(env="highway-hrl-v0", seeds=2, env_options="num_slots = 40")
 
 
-def test_cli_hierarchy_run_folder_on_an_open_road(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def hierarchy_run(tmp_path_factory):
+    """(experiment file, run folder, the ``--json`` summary line) of ``HIERARCHY_HIGHWAY``
+    trained once through the CLI: the run-folder test reads it, the worker-transfer test takes
+    its workers (read only)."""
+    folder = tmp_path_factory.mktemp("hierarchy")
+    path = folder / "tiny_highway.toml"
+    path.write_text(HIERARCHY_HIGHWAY)
+    out, printed = folder / "run", io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert train.main(["--exp", str(path), "--out", str(out), "--no-progress", "--json"]) == 0
+    return path, out, json.loads(printed.getvalue().strip().splitlines()[-1])
+
+
+def test_cli_hierarchy_run_folder_on_an_open_road(hierarchy_run):
     """The hierarchy through the same CLI: its manager/worker metrics, the periodic evaluation of
     the policy with memory, and an open-road time-space diagram."""
-    path = tmp_path / "tiny_highway.toml"
-    path.write_text(HIERARCHY_HIGHWAY)
-    out = tmp_path / "run"
-    assert train.main(["--exp", str(path), "--out", str(out), "--no-progress", "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    _, out, summary = hierarchy_run
     assert summary["env_steps"] == 240 and np.isfinite(summary["final_eval_return"]).all()
     header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
     assert {"goal_error", "worker_value", "lambda", "manager_actor_loss"} <= set(header)
@@ -131,14 +143,11 @@ def test_resume_ends_where_an_uninterrupted_run_ends(tiny, tmp_path):
                                   jax.tree.leaves(full.policy)[0])
 
 
-def test_frozen_worker_is_loaded_from_a_run_and_never_trained(tmp_path, capsys):
+def test_frozen_worker_is_loaded_from_a_run_and_never_trained(hierarchy_run, tmp_path, capsys):
     """Worker transfer (thesis Ch. 4.5.5): a new run's worker is one seed's final worker of an
-    earlier hierarchy run, unchanged by training, while the new manager learns; a worker that
-    sees a different part of the observation is refused."""
-    path = tmp_path / "tiny_highway.toml"
-    path.write_text(HIERARCHY_HIGHWAY.replace("seeds = 1", "seeds = 2"))
-    source = tmp_path / "source"
-    assert train.main(["--exp", str(path), "--out", str(source), "--no-progress"]) == 0
+    earlier hierarchy run (2 seeds), unchanged by training, while the new manager learns; a
+    worker that sees a different part of the observation is refused."""
+    path, source, _ = hierarchy_run
     target = tmp_path / "target"
     assert train.main(["--exp", str(path), "--out", str(target), "--no-progress",
                        "--set", f"frozen_worker={source}", "--set", "frozen_worker_seed=1"]) == 0
