@@ -59,12 +59,12 @@ def test_spaces_and_expert_interface(drive):
     assert env.observation_space(params).shape == (10, 15)
     assert env.action_space(params).shape == (10, 1)
     assert np.array_equal(env.av_slots, 249 - 25 * np.arange(10))
-    obs, state = env.reset(jax.random.PRNGKey(0), params)
+    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)  # compiled: op by op
     assert obs.shape == (10, 15) and bool(jnp.all(env.agent_mask(state, params)))
     label = env.expert_action(state, params)
     assert label.shape == (10, 1) and bool(jnp.all(jnp.abs(label) <= 5.0))
     flat, _ = make("platoon-imitation-v0", drive=str(drive), temporal=False)
-    assert flat.reset(jax.random.PRNGKey(0), params)[0].shape == (10, 3)
+    assert jax.jit(flat.reset)(jax.random.PRNGKey(0), params)[0].shape == (10, 3)
     with pytest.raises(ValidationError, match="controller"):
         make("platoon-imitation-v0", drive=str(drive), controller="nope")
 
@@ -113,9 +113,10 @@ def test_platoon_invariants_under_jit(drive):
 
 def test_bad_actions_are_read_at_the_boundary(drive):
     env, params = make("platoon-imitation-v0", drive=str(drive))
-    _, state = env.reset(jax.random.PRNGKey(0), params)
-    action = jnp.full((10, 1), jnp.nan).at[0, 0].set(jnp.inf)
-    obs, state, reward, *_, info = env.step(jax.random.PRNGKey(1), state, action, params)
+    _, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)  # compiled: op by op
+    action = jnp.full((10, 1), jnp.nan).at[0, 0].set(jnp.inf)  # costs several times the CPU
+    obs, state, reward, *_, info = jax.jit(env.step)(jax.random.PRNGKey(1), state, action,
+                                                     params)
     assert int(info["invalid_actions"]) == 10 and bool(jnp.all(jnp.isfinite(obs)))
 
 
