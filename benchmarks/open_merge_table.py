@@ -96,9 +96,12 @@ HUMAN_VARIANTS = {
     "dt0.2": ("human, dt 0.2 x 5", {}),
     "dt0.5": ("human, dt 0.5 x 2", {"dt": 0.5, "sub_steps": 2}),
     "unscaled": ("human, dt 0.2 x 5, unscaled noise", {"noise_form": "unscaled"}),
+    "unscaled_long": ("human, dt 0.2 x 5, unscaled noise, 500 s warm-up",
+                      {"noise_form": "unscaled", "warmup_steps": 2500}),
 }
 """All-human rows: the env as registered, at the merge benchmark's step, and with the noise of
-the 2018 papers (N(0, 0.2) per step, not scaled by sqrt(dt))."""
+the 2018 papers (N(0, 0.2) per step, not scaled by sqrt(dt)), also after a 500 s warm-up (the
+waves it starts reach the entry after about 500 s)."""
 
 
 def human_rows(variants: list[str]):
