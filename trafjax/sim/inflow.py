@@ -81,8 +81,11 @@ def entry_room(accel_fn, params, state: TrafficState, v_in):
     mine = state.active[None, :] & (state.lane[None, :] == jnp.arange(num_lanes)[:, None])
     gaps = jnp.where(mine, (state.position - state.length)[None, :]
                      - road.lane_start[:, None], jnp.inf)  # (L, N)
-    tail = jnp.argmin(gaps, axis=1)
     gap = jnp.min(gaps, axis=1)
+    # the first slot at that minimum (argmin's, by two plain reductions: a variadic argmin
+    # reduction is several times slower on CPU)
+    last = state.num_slots - 1  # (where no slot matches, a NaN gap, ``has`` is False below)
+    tail = jnp.min(jnp.where(gaps == gap[:, None], jnp.arange(state.num_slots), last), axis=1)
     has = jnp.isfinite(gap)
     gap = jnp.where(has, gap, 1e4)
     v_tail = jnp.where(has, state.speed[tail], v_in)

@@ -42,9 +42,10 @@ class SortedLanes:
     """Active slots in (lane, position) order: ``order`` (N,) slots, ``rank`` (N,) each slot's
     place in it, ``lane`` / ``position`` (N,) in that order (free slots carry lane L and go last),
     ``first`` (L + 1,) the rank where each lane begins (``first[L]`` = active vehicles);
-    ``behind`` (N + 1, L + 1): [q, k] the vehicles of lane k among the first q of the position
-    order, and ``upper`` (N,) per slot the length of the position order's prefix at or behind
-    it (its count of vehicles in lane k at or behind it is ``behind[upper, k]``)."""
+    ``behind`` (N, P) the running counts of lanes 0 .. L along the position order, packed two
+    lanes to a uint32 (``lanes_behind`` reads them: the vehicles of lane k among the first q),
+    and ``upper`` (N,) per slot the length of the position order's prefix at or behind it (its
+    count of vehicles in lane k at or behind it is ``lanes_behind(behind, upper, k)``)."""
 
     order: jnp.ndarray
     rank: jnp.ndarray
@@ -84,19 +85,72 @@ def _at_or_behind(key):
     return jnp.where(finite, u, n).astype(jnp.int32)
 
 
+def _packing(num_slots: int) -> tuple[int, int]:
+    """(lanes per uint32 running count, bits each): two of 16 bits while a count fits."""
+    return (2, 16) if num_slots < 2**16 else (1, 32)
+
+
+def _word(lane, num_slots: int):
+    """(packed count holding ``lane``, its bit offset there), bit operations on int32."""
+    per, bits = _packing(num_slots)
+    if per == 1:
+        return lane, jnp.zeros_like(lane, jnp.uint32)
+    return lane >> 1, ((lane & 1) * bits).astype(jnp.uint32)
+
+
+def _unpack(word, shift, num_slots: int):
+    """The count at bit offset ``shift`` of the packed uint32 ``word``, int32."""
+    per, bits = _packing(num_slots)
+    if per == 1:
+        return word.astype(jnp.int32)
+    return ((word >> shift) & jnp.uint32(2**bits - 1)).astype(jnp.int32)
+
+
+def _split(words, num_slots: int):
+    """(P,) packed counts -> (P x lanes per count,) int32 counts, lane order."""
+    per, bits = _packing(num_slots)
+    if per == 1:
+        return words.astype(jnp.int32)
+    low = (words & jnp.uint32(2**bits - 1)).astype(jnp.int32)
+    return jnp.stack([low, (words >> bits).astype(jnp.int32)], axis=1).reshape(-1)
+
+
+def _join(counts, num_words: int, num_slots: int):
+    """(C,) int32 counts (< 2^bits) of lanes 0 .. C - 1 -> (``num_words``,) packed uint32 words
+    (C <= ``num_words`` x lanes per word)."""
+    per, bits = _packing(num_slots)
+    c = jnp.pad(counts.astype(jnp.uint32), (0, num_words * per - counts.shape[0]))
+    c = c.reshape(num_words, per)
+    return c[:, 0] if per == 1 else c[:, 0] | (c[:, 1] << bits)
+
+
+def lanes_behind(behind, q, lane):
+    """The vehicles of ``lane`` (in [0, L)) among the first ``q`` (>= 1) entries of the position
+    order, from ``SortedLanes.behind``; ``q`` and ``lane`` broadcast, int32."""
+    column, shift = _word(lane, behind.shape[0])
+    return _unpack(behind[q - 1, column], shift, behind.shape[0])
+
+
 def sort_lanes(num_lanes: int, state: TrafficState) -> SortedLanes:
     """Order the slots by (lane, position), free slots last: the position order
-    (``trafjax.sim.order``) counted per lane (a stable counting sort by lane)."""
+    (``trafjax.sim.order``) counted per lane (a stable counting sort by lane, the free slots
+    counted as lane L; two lanes share one uint32 running count, so the cumsum is half as
+    wide)."""
     n = state.num_slots
     by_position, key = position_order.of(state)
     lane_p = jnp.where(state.active, state.lane, num_lanes).astype(jnp.int32)[by_position]
-    one_hot = (lane_p[:, None] == jnp.arange(num_lanes + 1, dtype=jnp.int32)).astype(jnp.int32)
-    behind = jnp.concatenate([jnp.zeros((1, num_lanes + 1), jnp.int32),
-                              jnp.cumsum(one_hot, axis=0, dtype=jnp.int32)])
-    first = jnp.concatenate([jnp.zeros(1, jnp.int32),
-                             jnp.cumsum(behind[n], dtype=jnp.int32)])[: num_lanes + 1]
-    # the count of its own lane at or behind it, picked by the one-hot row (no batched gather)
-    rank_p = jnp.sum(one_hot * (first[None, :] + behind[:n]), axis=1, dtype=jnp.int32)
+    column, shift = _word(lane_p, n)
+    words = range(num_lanes // _packing(n)[0] + 1)  # lanes 0 .. L
+    behind = jnp.cumsum(jnp.stack([jnp.where(column == w, jnp.uint32(1) << shift, jnp.uint32(0))
+                                   for w in words], axis=1), axis=0, dtype=jnp.uint32)
+    first = jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.cumsum(
+        _split(behind[n - 1], n)[:num_lanes], dtype=jnp.int32)])
+    # its place: its lane's first rank + the count of its lane up to it, less itself; the first
+    # ranks are packed as the counts are (both < 2^bits), and the word picked by static selects
+    # (no batched gather)
+    base = _join(first, len(words), n)
+    word = sum(jnp.where(column == w, behind[:, w] + base[w], jnp.uint32(0)) for w in words)
+    rank_p = _unpack(word, shift, n) - 1
     rank = jnp.zeros(n, jnp.int32).at[by_position].set(rank_p)
     order = jnp.zeros(n, jnp.int32).at[rank_p].set(by_position)
     upper = jnp.zeros(n, jnp.int32).at[by_position].set(_at_or_behind(key))
@@ -172,7 +226,7 @@ def other_lane(network: Network, s: SortedLanes, state: TrafficState, offset: in
     valid = (target >= 0) & (target < network.num_lanes)
     k = jnp.clip(target, 0, network.num_lanes - 1)
     # the first of lane k ahead, in (lane, position) order
-    j = s.first[k] + s.behind[pick(s.upper, slot), k]
+    j = s.first[k] + lanes_behind(s.behind, pick(s.upper, slot), k)
     leader = _resolve(network, s, k, j, lead=True)
     follower = _resolve(network, s, k, j - 1, lead=False)
     return jnp.where(valid, leader, NO_LEADER), jnp.where(valid, follower, NO_LEADER)
