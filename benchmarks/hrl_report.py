@@ -41,6 +41,8 @@ from trafjax.sim.step import Frame  # noqa: E402
 METHODS = {"td3": "TD3", "hrl": "HRL", "hiro": "HIRO", "hac": "HAC", "cher": "CHER",
            "cher_dyn": "CHER (dynamic lambda)"}
 TASKS = {"ring": "ring-hrl-v0", "highway": "highway-hrl-v0"}
+SMOOTH = 50  # learning curves: trailing mean over this many iterations (the returns vary
+# about 3x with the ring length an episode draws)
 
 
 def zero_policy(env, params):
@@ -147,7 +149,7 @@ def main(argv=None) -> int:
                   f"| {numbers['return']:.4g} | {numbers['mean_speed']:.2f} | "
                   f"{numbers['throughput']:.0f} | {numbers['collisions']:.1f} | {goal_error} "
                   f"| {lam} |")
-            runfolder.learning_curve(run_dir, ax=axes[t_index], label=label)
+            runfolder.learning_curve(run_dir, ax=axes[t_index], label=label, smooth=SMOOTH)
             if best is None or numbers["return"] > best[1]:
                 best = (label, numbers["return"], run, policies[0])
             if task == "ring" and method in ("hrl", "cher"):
@@ -160,7 +162,7 @@ def main(argv=None) -> int:
                 ax.set_title(f"{label} on {env_name}, seed 0")
                 ax.set_xlabel("time since control start (s)")
                 ax.legend()
-        axes[t_index].set_title(env_name)
+        axes[t_index].set_title(f"{env_name} (trailing mean of {SMOOTH} iterations)")
         if best is not None:
             timespace_pair(base_env, base_params, best, args.figures / f"hrl_timespace_{task}.png")
     track_axes[0].set_ylabel("speed (m/s)")

@@ -213,10 +213,20 @@ def final_metric(run_dir: str | Path, name: str) -> float:
     return float(np.nanmean(last)) if np.isfinite(last).any() else float("nan")
 
 
+def trailing_mean(curves: np.ndarray, window: int) -> np.ndarray:
+    """(seeds, points) -> each point's mean over the last ``window`` points up to it (fewer at
+    the start), NaNs skipped."""
+    with warnings.catch_warnings():  # a window of NaNs only (before the first episode) stays NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.stack([np.nanmean(curves[:, max(0, i + 1 - window):i + 1], axis=1)
+                         for i in range(curves.shape[1])], axis=1)
+
+
 def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None, label=None,
-                   column: str | None = None):
+                   column: str | None = None, smooth: int = 1):
     """Mean and min-max band over seeds of ``column`` (default: the episode return,
-    ``mean_return`` or ``policy_return``) against env steps."""
+    ``mean_return`` or ``policy_return``) against env steps; with ``smooth`` > 1 each seed's
+    curve is first its trailing mean over that many logged iterations."""
     import matplotlib.pyplot as plt
 
     with (Path(run_dir) / "metrics.csv").open() as f:
@@ -231,6 +241,8 @@ def learning_curve(run_dir: str | Path, path: str | Path | None = None, ax=None,
     for r in rows:
         curves[int(r["seed"]), index[float(r["env_steps"])]] = float(r[column])
     curves = np.stack([nan_forward_fill(c) for c in curves])
+    if smooth > 1:
+        curves = trailing_mean(curves, smooth)
     if not np.isfinite(curves).any():
         curves = np.zeros_like(curves)  # no episode finished yet: an empty curve
     own = ax is None
