@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
-from experiment_files import TINY_CHER
+from experiment_files import TINY_PPO_RING
 
 from trafjax import experiments, grid, replicas, runner
 
@@ -65,8 +65,9 @@ def test_host_devices_after_jax_started_is_one_clear_error():
 
 
 def test_train_devices_flag_trains_as_one_device_does(tmp_path):
-    exp_file = tmp_path / "tiny_cher.toml"
-    exp_file.write_text(TINY_CHER.format(env="ring-hrl-v0", seeds=2, env_options=""))
+    exp_file = tmp_path / "tiny_ppo.toml"
+    # test_train's and test_evaluate_run's tiny run: its one-device programs are often cached
+    exp_file.write_text(TINY_PPO_RING.format(total_steps=640))
     split_dir, one_dir = tmp_path / "split", tmp_path / "one"
     cli = [sys.executable, "-m", "trafjax.train", "--exp", str(exp_file), "--no-progress"]
     out = subprocess.run(cli + ["--devices", "2", "--out", str(split_dir)], capture_output=True,
@@ -75,7 +76,7 @@ def test_train_devices_flag_trains_as_one_device_does(tmp_path):
     runner.train(experiments.load(str(exp_file)), one_dir, progress=False)
     split = pd.read_csv(split_dir / "metrics.csv").drop(columns="wall_s")
     one = pd.read_csv(one_dir / "metrics.csv").drop(columns="wall_s")
-    assert list(split.columns) == list(one.columns) and len(split) == len(one) == 12
+    assert list(split.columns) == list(one.columns) and len(split) == len(one) == 16 * 2
     # the same training up to float32 rounding (each device's matmuls see another batch)
     np.testing.assert_allclose(split.to_numpy(float), one.to_numpy(float), rtol=1e-4, atol=1e-4)
 
