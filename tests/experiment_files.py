@@ -1,13 +1,15 @@
 """Tiny experiment files shared by the CLI and runner tests (TOML text, written to tmp_path)."""
 
-TINY_PPO_RING = """
-algorithm = "ppo"
+TINY_RING = """
 env = "ring-v0"
 seeds = 2
 [env_options]
 warmup_steps = 10
 horizon = 40
-[config]
+"""
+"""The 40-step ring-v0 with 2 seeds that the tiny ring experiments below train on."""
+
+TINY_PPO_RING = 'algorithm = "ppo"' + TINY_RING + """[config]
 total_steps = {total_steps}
 num_envs = 2
 num_steps = 20
@@ -39,14 +41,7 @@ critic_hidden = [8]
 """CHER with (8,) networks, 240 env steps: format ``env``, ``seeds`` and extra ``env_options``
 lines."""
 
-TINY_TRPO_RING = """
-algorithm = "trpo"
-env = "ring-v0"
-seeds = 2
-[env_options]
-warmup_steps = 10
-horizon = 40
-[config]
+TINY_TRPO_RING = 'algorithm = "trpo"' + TINY_RING + """[config]
 total_steps = 80
 num_envs = 2
 num_steps = 20
