@@ -90,6 +90,8 @@ def misuse(args) -> str | None:
         return "--fallback goes with --resume DIR"
     if args.seed is not None and not 0 <= args.seed < runner.SEED_LIMIT:
         return f"--seed {args.seed}: must be an integer in [0, {runner.SEED_LIMIT - 1}]"
+    if args.devices < 1:
+        return f"--devices {args.devices}: must be at least 1"
     return None
 
 
@@ -130,8 +132,9 @@ def main(argv=None) -> int:
         return 0
     if args.resume is None and not args.exp:
         parser.error("give --exp NAME (see --list) or --resume DIR")
-    if args.devices < 1:
-        return error(f"--devices {args.devices}: must be at least 1", 2)
+    problem = misuse(args)
+    if problem is not None:
+        return error(problem, 2)
     replicas.set_host_devices(args.devices)  # before the first JAX operation
     quiet_libraries()
     compile_cache.enable(args.compile_cache)
@@ -143,10 +146,7 @@ def main(argv=None) -> int:
 
 
 def train_cli(args) -> int:
-    """Check, build, train, plot, summarise; -> the exit status."""
-    problem = misuse(args)
-    if problem is not None:
-        return error(problem, 2)
+    """Build, train, plot, summarise (the flags are checked); -> the exit status."""
     try:
         run, out = prepare(args)
     except (ValueError, TypeError) as err:  # ValidationError, ExperimentError, RunFolderError
