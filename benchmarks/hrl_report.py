@@ -5,7 +5,8 @@ highway-hrl-v0 (thesis Fig. 4.5-4.7).
 
 Reads the run folders ``<runs>/<method>_<task>`` written by ``python -m trafjax.train --exp
 <method>_<task> --out <runs>/<method>_<task>`` (methods td3 (``td3_<task>_hrl``), hrl, hiro,
-hac, cher, cher_dyn; tasks ring, highway; missing ones are skipped). Every training seed's final
+hac, cher, cher_dyn; tasks ring, highway; missing runs are skipped, and a task without runs gets
+no table and no panel). Every training seed's final
 deterministic policy drives ``--episodes`` evaluation episodes; the tables give the return, the
 mean speed of all vehicles (m/s), the throughput (veh/h past x = 0 on the ring, past the end of the
 control range x = 2300 m on the highway), collisions, and for the hierarchies the goal-tracking
@@ -104,11 +105,70 @@ def evaluate_policies(env, params, policies, keys) -> list[dict]:
 
 
 def summarise(rows: list[dict]) -> dict:
-    return {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+    """Mean over episodes of each number, NaN entries left out (NaN if all are)."""
+    def mean(values):
+        finite = [v for v in values if not np.isnan(v)]
+        return float(np.mean(finite)) if finite else float("nan")
+    return {k: mean([r[k] for r in rows]) for k in rows[0]}
 
 
 def seed_policies(run, states):
     return [runner.final_policy(run, states, s) for s in range(run.num_seeds)]
+
+
+def runs_of(runs: Path, task: str) -> list[tuple[str, str, Path]]:
+    """(method, label, run folder) of every finished run of ``task`` under ``runs``."""
+    found = [(method, label, runs / run_name(method, task)) for method, label in METHODS.items()]
+    return [row for row in found if (row[2] / "summary.json").is_file()]
+
+
+def report_task(task: str, found, keys, figures: Path, curve_ax, track_axes) -> None:
+    """Print ``task``'s table (all-human first, then every run in ``found``), draw its learning
+    curves on ``curve_ax``, CHER's and HRL's goal tracking on ``track_axes`` (ring only) and
+    save the all-human against best-method time-space pair."""
+    env_name = TASKS[task]
+    print(f"\n### {env_name}\n")
+    print("| method | seeds | env steps | train wall (s) | eval return | mean speed (m/s) "
+          "| throughput (veh/h) | collisions | goal error (m/s) | final lambda |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    base_env, base_params = make(env_name, av_controller="human")
+    base = summarise(evaluate_policies(base_env, base_params,
+                                       [zero_policy(base_env, base_params)], keys))
+    print(f"| all human | - | - | - | {base['return']:.4g} | {base['mean_speed']:.2f} | "
+          f"{base['throughput']:.0f} | {base['collisions']:.1f} | - | - |")
+    best = None
+    for method, label, run_dir in found:
+        run = runner.load_run(run_dir)
+        policies = seed_policies(run, runner.restore_final_states(run, run_dir))
+        numbers = summarise(evaluate_policies(run.env, run.env_params, policies, keys))
+        info = runfolder.summary(run_dir)
+        final_lambda = runfolder.final_metric(run_dir, "lambda")
+        lam = "" if np.isnan(final_lambda) else f"{final_lambda:.3g}"
+        goal_error = "" if np.isnan(numbers["goal_error"]) else f"{numbers['goal_error']:.2f}"
+        print(f"| {label} | {run.num_seeds} | {info['env_steps']:.0f} | {info['wall_s']:.0f} "
+              f"| {numbers['return']:.4g} | {numbers['mean_speed']:.2f} | "
+              f"{numbers['throughput']:.0f} | {numbers['collisions']:.1f} | {goal_error} "
+              f"| {lam} |")
+        runfolder.learning_curve(run_dir, ax=curve_ax, label=label, smooth=SMOOTH)
+        if best is None or numbers["return"] > best[1]:
+            best = (label, numbers["return"], run, policies[0])
+        if task == "ring" and method in ("hrl", "cher"):
+            plot_goal_tracking(run, policies[0], keys[0], label,
+                               track_axes[0 if method == "hrl" else 1])
+    curve_ax.set_title(f"{env_name} (trailing mean of {SMOOTH} iterations)")
+    timespace_pair(base_env, base_params, best, figures / f"hrl_timespace_{task}.png")
+
+
+def plot_goal_tracking(run, policy, key, label: str, ax) -> None:
+    """The assigned goal and the AV's speed along one evaluation episode (thesis Fig. 4.6)."""
+    out = jax.device_get(jax.jit(lambda k: episode(run.env, run.env_params, policy, k))(key))
+    time_s = np.arange(len(out["reward"])) * float(run.env_params.sim.dt)
+    ax.plot(time_s, np.asarray(out["goal"])[:, 0], label="assigned goal")
+    ax.plot(time_s, np.asarray(out["achieved"])[:, 0], label="AV speed")
+    ax.set_title(f"{label} on {run.env.name}, seed 0")
+    ax.set_xlabel("time since control start (s)")
+    ax.set_ylabel("speed (m/s)")
+    ax.legend()
 
 
 def main(argv=None) -> int:
@@ -118,58 +178,23 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--figures", type=Path, default=Path("docs/figures"))
     args = p.parse_args(argv)
+    found = {task: runs_of(args.runs, task) for task in TASKS}
+    tasks = [task for task in TASKS if found[task]]
+    if not tasks:
+        p.error(f"no finished run under {args.runs} (expected folders such as "
+                f"{args.runs / run_name('cher', 'ring')})")
     args.figures.mkdir(parents=True, exist_ok=True)
-    curves, axes = plt.subplots(1, len(TASKS), figsize=(12, 4), dpi=120)
+    curves, axes = plt.subplots(1, len(tasks), figsize=(6 * len(tasks), 4), dpi=120,
+                                squeeze=False)
     tracking, track_axes = plt.subplots(1, 2, figsize=(12, 3.6), dpi=120, sharey=True)
-    for t_index, (task, env_name) in enumerate(TASKS.items()):
-        keys = list(jax.random.split(jax.random.PRNGKey(2026), args.episodes))
-        print(f"\n### {env_name}\n")
-        print("| method | seeds | env steps | train wall (s) | eval return | mean speed (m/s) "
-              "| throughput (veh/h) | collisions | goal error (m/s) | final lambda |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
-        base_env, base_params = make(env_name, av_controller="human")
-        base = summarise(evaluate_policies(base_env, base_params,
-                                           [zero_policy(base_env, base_params)], keys))
-        print(f"| all human | - | - | - | {base['return']:.4g} | {base['mean_speed']:.2f} | "
-              f"{base['throughput']:.0f} | {base['collisions']:.1f} | - | - |")
-        best = None
-        for method, label in METHODS.items():
-            run_dir = args.runs / run_name(method, task)
-            if not (run_dir / "summary.json").is_file():
-                continue
-            run = runner.load_run(run_dir)
-            states = runner.restore_final_states(run, run_dir)
-            policies = seed_policies(run, states)
-            numbers = summarise(evaluate_policies(run.env, run.env_params, policies, keys))
-            info = runfolder.summary(run_dir)
-            final_lambda = runfolder.final_metric(run_dir, "lambda")
-            lam = "" if np.isnan(final_lambda) else f"{final_lambda:.3g}"
-            goal_error = "" if np.isnan(numbers["goal_error"]) else f"{numbers['goal_error']:.2f}"
-            print(f"| {label} | {run.num_seeds} | {info['env_steps']:.0f} | {info['wall_s']:.0f} "
-                  f"| {numbers['return']:.4g} | {numbers['mean_speed']:.2f} | "
-                  f"{numbers['throughput']:.0f} | {numbers['collisions']:.1f} | {goal_error} "
-                  f"| {lam} |")
-            runfolder.learning_curve(run_dir, ax=axes[t_index], label=label, smooth=SMOOTH)
-            if best is None or numbers["return"] > best[1]:
-                best = (label, numbers["return"], run, policies[0])
-            if task == "ring" and method in ("hrl", "cher"):
-                out = jax.device_get(jax.jit(lambda k, pol=policies[0], r=run: episode(
-                    r.env, r.env_params, pol, k))(keys[0]))
-                time_s = np.arange(len(out["reward"])) * float(run.env_params.sim.dt)
-                ax = track_axes[0 if method == "hrl" else 1]
-                ax.plot(time_s, np.asarray(out["goal"])[:, 0], label="assigned goal")
-                ax.plot(time_s, np.asarray(out["achieved"])[:, 0], label="AV speed")
-                ax.set_title(f"{label} on {env_name}, seed 0")
-                ax.set_xlabel("time since control start (s)")
-                ax.legend()
-        axes[t_index].set_title(f"{env_name} (trailing mean of {SMOOTH} iterations)")
-        if best is not None:
-            timespace_pair(base_env, base_params, best, args.figures / f"hrl_timespace_{task}.png")
-    track_axes[0].set_ylabel("speed (m/s)")
+    keys = list(jax.random.split(jax.random.PRNGKey(2026), args.episodes))
+    for task, ax in zip(tasks, axes[0], strict=True):
+        report_task(task, found[task], keys, args.figures, ax, track_axes)
     curves.tight_layout()
     curves.savefig(args.figures / "hrl_learning_curves.png")
-    tracking.tight_layout()
-    tracking.savefig(args.figures / "hrl_goal_tracking.png")
+    if "ring" in tasks:
+        tracking.tight_layout()
+        tracking.savefig(args.figures / "hrl_goal_tracking.png")
     return 0
 
 
