@@ -83,7 +83,7 @@ def test_train_devices_flag_trains_as_one_device_does(tmp_path):
     bad = subprocess.run(cli + ["--devices", "0", "--out", str(tmp_path / "bad")],
                          capture_output=True, text=True)
     assert bad.returncode == 2
-    assert bad.stderr.strip() == "error: --devices 0: must be at least 1"
+    assert bad.stderr.strip() == "error: --devices 0: must be > 0"
     assert not (tmp_path / "bad").exists()
 
 

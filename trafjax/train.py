@@ -90,8 +90,8 @@ def misuse(args) -> str | None:
         return "--fallback goes with --resume DIR"
     if args.seed is not None and not 0 <= args.seed < runner.SEED_LIMIT:
         return f"--seed {args.seed}: must be an integer in [0, {runner.SEED_LIMIT - 1}]"
-    if args.devices < 1:
-        return f"--devices {args.devices}: must be at least 1"
+    if not args.devices > 0:
+        return f"--devices {args.devices}: must be > 0"
     return None
 
 
