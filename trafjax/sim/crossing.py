@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from trafjax.sim.junction import LANE_WIDTH, time_to_cover
 from trafjax.sim.scenarios import VEHICLE_LENGTH, Scenario, check_ring_fits, ring
 from trafjax.sim.state import TrafficState
 from trafjax.sim.step import Frame, SimParams, update_leaders
@@ -57,8 +58,6 @@ from trafjax.validation import (
     fail,
     validate,
 )
-
-LANE_WIDTH = 3.2  # m, SUMO's default lane width: the conflict area's length along the path
 
 
 def figure_eight_length(radius):
@@ -114,9 +113,7 @@ def inside(c: CrossingParams, center, state: TrafficState, length):
 def clear_time(c: CrossingParams, distance, state: TrafficState):
     """(N,) s: time to cover ``distance`` + ``width`` + the own length from the current speed
     at ``clear_accel``: the time a yielding vehicle needs to leave the crossing."""
-    d = distance + c.width + state.length
-    v = state.speed
-    return (jnp.sqrt(v**2 + 2.0 * c.clear_accel * d) - v) / c.clear_accel
+    return time_to_cover(state.speed, distance + c.width + state.length, c.clear_accel)
 
 
 def held(c: CrossingParams, state: TrafficState, length):

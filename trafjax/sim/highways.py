@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from trafjax.sim.junction import ACCEPTANCE, JunctionParams
 from trafjax.sim.lane_change import LaneChangeParams, decision_capacity
 from trafjax.sim.lanes import Segment, road_from_segments
 from trafjax.sim.network import Network
@@ -100,7 +101,8 @@ def merge(*, main_inflow: float = 2000.0, ramp_inflow: float = 100.0,
           main_speed_in: float = 10.0, ramp_speed_in: float = 7.5, av_fraction: float = 0.0,
           pre_merge: float = 600.0, post_merge: float = 100.0, ramp_length: float = 200.0,
           join_length: float = 50.0, speed: float = 30.0, dt: float = 0.2, noise: float = 0.2,
-          num_slots: int = 200, **options):
+          num_slots: int = 200, merge_model: str = "lane_change",
+          junction: dict | None = None, **options):
     """The open merge of Ch. 7 (Flow's merge): a single-lane main road (lane 1) of
     ``pre_merge`` (100 + 500) + ``post_merge`` (100) m at ``speed`` m/s, and an on-ramp (lane 0)
     of ``ramp_length`` m that runs beside it up to the junction at ``pre_merge``, closed to lane
@@ -109,7 +111,14 @@ def merge(*, main_inflow: float = 2000.0, ramp_inflow: float = 100.0,
     its end and wait). Inflows: ``main_inflow`` veh/h entering at ``main_speed_in`` (Flow: 2000
     at 10 m/s) and ``ramp_inflow`` at ``ramp_speed_in`` (100 at 7.5 m/s); dt 0.2 s; Flow's IDM
     (a 1, b 1.5, T 1, v0 30) with noise 0.2. ``av_fraction`` counts over all inserted vehicles.
+    ``merge_model``: ``lane_change`` (the above), or a priority junction at ``pre_merge``
+    (``sim.junction``: ramp vehicles wait at a stop line there unless accepted, then enter the
+    main lane at their own speed) with ``sim.junction.ACCEPTANCE``'s ``yield`` (SUMO's right of
+    way) or ``forced`` (Flow's merge, whose drivers ignore right of way); ``junction``
+    overrides fields of ``JunctionParams``.
     """
+    if merge_model not in MERGE_MODELS:
+        raise fail("merge_model", merge_model, f"one of {list(MERGE_MODELS)}")
     if not (np.isfinite(join_length) and 0.0 < join_length < post_merge):
         raise fail("join_length", join_length, f"in (0, post_merge = {post_merge:g}) m")
     if not (np.isfinite(ramp_length) and 0.0 < ramp_length < pre_merge):
@@ -118,9 +127,20 @@ def merge(*, main_inflow: float = 2000.0, ramp_inflow: float = 100.0,
                 Segment(ramp_length, 2, speed),
                 Segment(join_length, 2, speed),
                 Segment(post_merge - join_length, 1, speed, first_lane=1))
-    return open_multilane(segments, (ramp_inflow, main_inflow), (ramp_speed_in, main_speed_in),
-                          num_slots=num_slots, av_fraction=av_fraction,
-                          lane_change_from=(pre_merge, 0.0), dt=dt, noise=noise, **options)
+    if merge_model != "lane_change":
+        options = {"junction": (0, 1), "merge_courtesy": False, **options}
+        junction = {**ACCEPTANCE[merge_model], **(junction or {})}
+    scenario, params = open_multilane(
+        segments, (ramp_inflow, main_inflow), (ramp_speed_in, main_speed_in),
+        num_slots=num_slots, av_fraction=av_fraction, lane_change_from=(pre_merge, 0.0), dt=dt,
+        noise=noise, **options)
+    return checked(scenario, params.replace(junction=JunctionParams(**(junction or {}))))
+
+
+MERGE_MODELS = ("lane_change", *ACCEPTANCE)
+"""How ramp vehicles join the main road in ``merge``: MOBIL's mandatory change into a safe gap
+along the join zone, or a priority junction at its start (``sim.junction``) where they yield
+(SUMO's right of way) or force their way in (Flow's merge)."""
 
 
 BOTTLENECK_EDGES = ((100.0, 4), (310.0, 4), (140.0, 4), (280.0, 2), (155.0, 1))

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from trafjax.sim import controllers, inflow, lane_change, models, neighbours, noise, order
+from trafjax.sim import controllers, inflow, junction, lane_change, models, neighbours, noise, order
 from trafjax.sim.inflow import inflow_is_av
 from trafjax.sim.network import Network, RoadParams, find_leaders, speed_limit_ahead
 from trafjax.sim.state import AV, HUMAN, TrafficState
@@ -49,6 +49,7 @@ class SimParams(Validated):
     lane_change: lane_change.LaneChangeParams = struct.field(
         default_factory=lane_change.LaneChangeParams
     )
+    junction: junction.JunctionParams = struct.field(default_factory=junction.JunctionParams)
 
     def check(self):
         if not self.av_accel_max > self.av_accel_min:
@@ -94,6 +95,9 @@ class Simulator:
       decision is due (``lane_change.change_lanes``; all of them in a step with more); None:
       every slot. The results are the same; a capacity near the due count
       (``lane_change.decision_capacity``) makes the step faster.
+    - ``junction``: None, or (ramp lane, main lane) of a multi-lane open road whose ramp meets
+      the main road at a priority junction (``sim.junction``: ramp vehicles yield at the
+      ramp's ``lane_change_from`` and enter the main lane there at their own speed).
     """
 
     network: Network
@@ -108,6 +112,7 @@ class Simulator:
     lane_changes: bool = True
     merge_courtesy: bool = True
     lane_change_capacity: int | None = None
+    junction: tuple[int, int] | None = None
 
     def __post_init__(self):
         if self.human_model not in models.HUMAN_MODELS:
@@ -130,6 +135,13 @@ class Simulator:
                 isinstance(self.lane_change_capacity, int) and self.lane_change_capacity >= 1):
             raise fail("lane_change_capacity", self.lane_change_capacity,
                        "None or an integer >= 1")
+        lanes = range(self.network.num_lanes)
+        if self.junction is not None and not (
+                self.network.topology == "open" and isinstance(self.junction, tuple)
+                and len(self.junction) == 2 and set(self.junction) <= set(lanes)
+                and self.junction[0] != self.junction[1]):
+            raise fail("junction", self.junction,
+                       "None or (ramp lane, main lane), two lanes of a multi-lane open road")
 
     def replace(self, **changes) -> Simulator:
         return dataclasses.replace(self, **changes)
@@ -161,6 +173,8 @@ class Simulator:
                 and self.merge_courtesy):
             gap, v_lead = lane_change.yield_to_mergers(self.network, params, state)
             seen = state.replace(gap=gap, leader_speed=v_lead)
+        if self.junction is not None:
+            seen = junction.yield_view(params.junction, params.road, seen, *self.junction)
         accel = self.human_accel(params, seen, key)
         if self.human_failsafe:
             accel = models.apply_failsafe(accel, seen.speed, seen.leader_speed,
@@ -177,6 +191,8 @@ class Simulator:
         if self.network.topology == "open" and self.network.num_lanes > 1:
             moved = order.repair(apply_outflow(params.road, state))
             state = inflow.apply_lane_inflow(self.accel_fn, params, moved, av_id)
+            if self.junction is not None:
+                state = junction.enter(params.road, state, *self.junction, params.dt)
         else:
             state = apply_boundaries(self.network, params, state, av_id)
         if self.network.num_lanes > 1 and self.lane_changes:
