@@ -2,8 +2,8 @@
 AVs, beside the thesis's numbers, and time-space diagrams.
 
     python benchmarks/open_merge_table.py [--seeds 4] [--runs DIR,...]
-        [--human dt0.2,dt0.5,unscaled] [--figures docs/figures/open_merge] [--json]
-        [--curves DIR,...]
+        [--human dt0.2,dt0.5,unscaled] [--sumo sumo,flow-way] [--figures docs/figures/open_merge]
+        [--json] [--curves DIR,...]
 
 Rows: the all-human merge (every AV driving as a human, ``controller="human"``; ``--human``
 also at the merge benchmark's dt 0.5 x 2 steps, or with the 2018 papers' unscaled noise, to
@@ -14,8 +14,14 @@ open merge at the run's penetration). Per row, mean +- std over ``--seeds`` epis
 episode, after the env's warm-up), the mean speed of all vehicles (m/s), the share of
 vehicle-seconds on the main road below 5 m/s (the stop-and-go waves), the env's return, and
 the vehicles waiting to enter at the end. A time-space diagram of seed 0 of each row goes to
-``--figures``. ``--curves`` draws the learning curves of run folders (mean and min-max band over
-seeds) on one axis, ``transfer_curves.png`` (thesis Fig. 7.5: the merge trained from scratch
+``--figures``. ``--sumo`` adds the reference: Flow's merge network in SUMO through libsumo
+(``sumo_flow_nets.build_merge``) at ``--sumo-dt`` (0.2 s), a 100 s warm-up and 600 s measured,
+driven by SUMO's own IDM (``sumo``, ``sumo-sm1``) or the Flow way (``flow-way``, ``flow-way-sm9``:
+IDM + N(0, 0.2) in Python), in SUMO's default speed mode or Flow's (``SUMO_VARIANTS``), one
+episode per seed, with the same metrics and how the ramp vehicles merge (``sumo_merge.py``);
+every row also gives the mean speed at which ramp vehicles join the main lane. ``--curves``
+draws the learning curves of run folders (mean and min-max band over seeds) on one axis,
+``transfer_curves.png`` (thesis Fig. 7.5: the merge trained from scratch
 against the merge warm-started from the ring policy).
 """
 
@@ -75,13 +81,19 @@ def episodes(env, params, policy, seeds: int):
             jax.tree.map(lambda x: np.asarray(x[0]), frames))
 
 
-def draw(env, params, frames, title: str, path: Path) -> None:
+def draw(params, frames, title: str, path: Path) -> None:
+    """Seed 0's time-space diagram, one panel per lane (``frames["av"]`` None: nobody marked)."""
     layout = plot.RoadLayout.of(params.sim.road, ring=False)
     keep = frames["alive"]
+    marked = None if frames["av"] is None else frames["av"][keep]
     plot.lane_time_space_diagrams(frames["time"][keep], frames["position"][keep],
                                   frames["speed"][keep], frames["active"][keep],
-                                  frames["lane"][keep], layout, marked=frames["av"][keep],
+                                  frames["lane"][keep], layout, marked=marked,
                                   title=title, path=path, max_speed=30.0)
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name).strip("_")[:60]
 
 
 def summarise(name: str, metrics: dict, wall_s: float) -> dict:
@@ -95,13 +107,72 @@ def summarise(name: str, metrics: dict, wall_s: float) -> dict:
 HUMAN_VARIANTS = {
     "dt0.2": ("human, dt 0.2 x 5", {}),
     "dt0.5": ("human, dt 0.5 x 2", {"dt": 0.5, "sub_steps": 2}),
+    "yield": ("human, dt 0.2 x 5, yielding junction", {"merge_model": "yield"}),
+    "lane_change": ("human, dt 0.2 x 5, lane-change merge", {"merge_model": "lane_change"}),
+    "lane_change_dt0.5": ("human, dt 0.5 x 2, lane-change merge",
+                          {"merge_model": "lane_change", "dt": 0.5, "sub_steps": 2}),
     "unscaled": ("human, dt 0.2 x 5, unscaled noise", {"noise_form": "unscaled"}),
     "unscaled_long": ("human, dt 0.2 x 5, unscaled noise, 500 s warm-up",
                       {"noise_form": "unscaled", "warmup_steps": 2500}),
 }
-"""All-human rows: the env as registered, at the merge benchmark's step, and with the noise of
-the 2018 papers (N(0, 0.2) per step, not scaled by sqrt(dt)), also after a 500 s warm-up (the
-waves it starts reach the entry after about 500 s)."""
+"""All-human rows: the env as registered (ramp vehicles forcing their way in at the junction),
+at the merge benchmark's step, with a junction where they yield (SUMO's right of way) or the
+lane-change merge (the env's before Dec 18), and with the noise of the 2018 papers (N(0, 0.2)
+per step, not scaled by sqrt(dt)), also after a 500 s warm-up."""
+
+SUMO_VARIANTS = {
+    "sumo": ("SUMO IDM, right of way", "sumo", None),
+    "sumo-sm1": ("SUMO IDM, speed mode 1", "sumo", 1),
+    "flow-way": ("Flow way, speed mode 1 (Flow's merge)", "flow-way", 1),
+    "flow-way-sm9": ("Flow way, speed mode 9", "flow-way", 9),
+}
+"""SUMO rows (``sumo_merge.merge_episode``): name -> (row, way, speed mode). Flow's merge files
+give their humans ``obey_safe_speed`` (speed mode 1: safe speed only, right of way ignored)."""
+
+
+def sumo_rows(variants: list[str], seeds: int, dt: float, figures: Path) -> list[dict]:
+    """One row per SUMO variant at step ``dt``: ``seeds`` episodes (SUMO's own IDM is
+    deterministic: one), 100 s warm-up, 600 s measured; seed 0's time-space diagram goes to
+    ``figures``."""
+    sumo_merge = _sibling("sumo_merge")
+    _, params = make("open-merge-v0", controller="human")
+    out = []
+    for variant in variants:
+        name, way, mode = SUMO_VARIANTS[variant]
+        t0 = time.perf_counter()
+        runs = [sumo_merge.merge_episode(way, mode, seed=k, dt=dt, record=k == 0)
+                for k in range(seeds if way == "flow-way" else 1)]
+        frames = {**runs[0].pop("frames"), "av": None}
+        frames["alive"] = np.ones(len(frames["time"]), bool)
+        draw(params, frames, f"{name}, dt {dt:g}", figures / f"{_slug(f'{name} dt {dt:g}')}.png")
+        metrics = {k: np.array([r[k] for r in runs], float)
+                   for k in ("throughput", "mean_speed", "slow_share", "waiting_end",
+                             "collisions")}
+        row = summarise(f"{name}, dt {dt:g}", metrics, time.perf_counter() - t0)
+        row["merges"] = {k: runs[0][k] for k in ("merges", "entry_speed", "stopped_s",
+                                                 "follower_min_accel", "follower_speed_drop",
+                                                 "share_stopped")}
+        out.append(row)
+    return out
+
+
+def _sibling(name: str):
+    """Import the sibling script ``benchmarks/<name>.py`` (``benchmarks`` is not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def entry_speeds(frames) -> np.ndarray:
+    """Speeds (m/s) of seed 0's ramp vehicles at the first control step they are on the main
+    lane (a slot on the ramp one step and on the main lane the next, moving forward)."""
+    lane, act, x, v = (frames[k] for k in ("lane", "active", "position", "speed"))
+    joined = act[1:] & act[:-1] & (lane[:-1] != MAIN_LANE) & (lane[1:] == MAIN_LANE) & (
+        x[1:] >= x[:-1])
+    return v[1:][joined]
 
 
 def human_rows(variants: list[str]):
@@ -147,6 +218,9 @@ def main(argv=None) -> int:
     p.add_argument("--human", default="dt0.2",
                    help=f"all-human rows, comma-separated, of {', '.join(HUMAN_VARIANTS)} "
                         "(empty: none)")
+    p.add_argument("--sumo", default="",
+                   help=f"SUMO rows, comma-separated, of {', '.join(SUMO_VARIANTS)}")
+    p.add_argument("--sumo-dt", type=float, default=0.2, help="the SUMO rows' step (s)")
     p.add_argument("--figures", type=Path, default=Path("docs/figures/open_merge"))
     p.add_argument("--curves", default="",
                    help="run folders (comma-separated) whose learning curves share one plot")
@@ -155,6 +229,9 @@ def main(argv=None) -> int:
     args.figures.mkdir(parents=True, exist_ok=True)
     if args.curves:
         transfer_curves(args.curves.split(","), args.figures / "transfer_curves.png")
+    sumo = [v for v in args.sumo.split(",") if v]
+    for out in sumo_rows(sumo, args.seeds, args.sumo_dt, args.figures):
+        print(json.dumps(out) if args.json else _line(out), flush=True)
     compile_cache.enable(None)
     rows = list(human_rows([h for h in args.human.split(",") if h]))
     rows += list(run_rows([r for r in args.runs.split(",") if r]))
@@ -162,18 +239,24 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         metrics, frames = episodes(env, params, policy, args.seeds)
         out = summarise(name, metrics, time.perf_counter() - t0)
-        slug = "".join(c if c.isalnum() else "_" for c in name).strip("_")[:60]
-        draw(env, params, frames, name, args.figures / f"{slug}.png")
-        if args.json:
-            print(json.dumps(out), flush=True)
-            continue
-        print(f"{name:44} throughput {out['throughput'][0]:6.0f} +-{out['throughput'][1]:4.0f} "
-              f"veh/h ({out['throughput_vs_thesis_human']:+.1%} vs 1604)  speed "
-              f"{out['mean_speed'][0]:5.2f} +-{out['mean_speed'][1]:4.2f} m/s  below 5 m/s "
-              f"{out['slow_share'][0]:5.1%}  return {out['return'][0]:6.1f}  waiting "
-              f"{out['waiting_end'][0]:4.1f}  collisions {out['collisions'][0]:.0f}  "
-              f"({out['wall_s']:.0f} s)", flush=True)
+        joined = entry_speeds(frames)
+        out["merges"] = {"merges": len(joined), "entry_speed": [
+            float(joined.mean()), float(joined.std())] if len(joined) else None}
+        draw(params, frames, name, args.figures / f"{_slug(name)}.png")
+        print(json.dumps(out) if args.json else _line(out), flush=True)
     return 0
+
+
+def _line(out: dict) -> str:
+    """One row as text."""
+    ret = f"return {out['return'][0]:6.1f}  " if "return" in out else ""
+    entry = (out["merges"] or {}).get("entry_speed")
+    return (f"{out['row']:44} throughput {out['throughput'][0]:6.0f} +-{out['throughput'][1]:4.0f}"
+            f" veh/h ({out['throughput_vs_thesis_human']:+.1%} vs 1604)  speed "
+            f"{out['mean_speed'][0]:5.2f} +-{out['mean_speed'][1]:4.2f} m/s  below 5 m/s "
+            f"{out['slow_share'][0]:5.1%}  {ret}waiting {out['waiting_end'][0]:4.1f}  "
+            f"collisions {out['collisions'][0]:.0f}  entry speed "
+            f"{'-' if entry is None else f'{entry[0]:.1f}'} m/s  ({out['wall_s']:.0f} s)")
 
 
 if __name__ == "__main__":

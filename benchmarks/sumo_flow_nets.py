@@ -230,11 +230,13 @@ def insert_on_loop(num_vehicles: int, lengths: dict[str, float]) -> list[str]:
     return ids
 
 
-def flow_way_step(dt: float, rng: np.random.Generator, idm: dict = sumo_ring.IDM_PARAMS) -> None:
+def flow_way_step(dt: float, rng: np.random.Generator, idm: dict = sumo_ring.IDM_PARAMS,
+                  speed_mode: int = FLOW_SPEED_MODE) -> None:
     """One Flow-style simulation step of ``dt`` s over every vehicle present: read its speed and
     leader (gap + s0: ``getLeader`` subtracts the follower's minGap), IDM acceleration + N(0,
     ``FLOW_NOISE``) in Python (no leader: the free-road term), ``slowDown`` to the new speed
-    over 1 ms, then ``simulationStep``; vehicles that entered get Flow's speed mode 9."""
+    over 1 ms, then ``simulationStep``; vehicles that entered get ``speed_mode`` (default 9;
+    Flow's merge files ask for ``obey_safe_speed``, speed mode 1, which ignores right of way)."""
     import libsumo
 
     ids = libsumo.vehicle.getIDList()
@@ -251,7 +253,7 @@ def flow_way_step(dt: float, rng: np.random.Generator, idm: dict = sumo_ring.IDM
         libsumo.vehicle.slowDown(vid, max(v + (accel + eps) * dt, 0.0), 1e-3)
     libsumo.simulationStep()
     for vid in libsumo.simulation.getDepartedIDList():
-        libsumo.vehicle.setSpeedMode(vid, FLOW_SPEED_MODE)
+        libsumo.vehicle.setSpeedMode(vid, speed_mode)
 
 
 @contextlib.contextmanager

@@ -6,6 +6,9 @@ on-ramp fed 100 veh/h at 7.5 m/s; ``av_fraction`` of the inserted vehicles are A
 2: 10 / 25 / 33%), ``max_av`` of them under control (n_RL 5 / 13 / 17, ``TrafficEnv`` rows);
 AVs that enter on the ramp drive as humans (Flow's AVs enter on the main road only). dt 0.5 s,
 each action held for 2 simulator steps, horizon 750 actions (750 s), no warm-up (Flow's).
+Ramp vehicles join at a priority junction that they force their way into as Flow's drivers do
+(``merge_model="forced"``, ``sim.junction``); ``"yield"`` (SUMO's right of way) and
+``"lane_change"`` (MOBIL along a join zone, the merge before Dec 18) are the alternatives.
 
 - observation (5 max_av,): per row [v / vmax, (v_l - v) / vmax, gap_l / L, (v - v_f) / vmax,
   gap_f / L] (vmax ``obs_speed_scale`` 30 m/s, L ``obs_length_scale`` 700 m; no leader: v_l =
@@ -85,6 +88,7 @@ class MergeEnv(TrafficEnv):
     sub_steps: int = checked(2, POSITIVE_INT)
     dt: float = checked(0.5, POSITIVE, "s")  # simulator step
     noise_form: NoiseForm = "sqrt_dt"  # the human drivers' noise (``sim.step.Simulator``)
+    merge_model: str = "forced"  # how ramp vehicles join (``sim.highways.MERGE_MODELS``)
     exit_window: int = checked(10, POSITIVE_INT)
     num_slots: int = checked(200, POSITIVE_INT)
     controller: Controller = "policy"
@@ -96,7 +100,7 @@ class MergeEnv(TrafficEnv):
     def build(self):
         return highways.merge(av_fraction=self.av_fraction, dt=self.dt, num_slots=self.num_slots,
                               av_controller="human", controllers=("human", "external"),
-                              noise_form=self.noise_form)
+                              noise_form=self.noise_form, merge_model=self.merge_model)
 
     def default_params(self) -> MergeParams:
         sim = self._built[1]
