@@ -13,7 +13,9 @@ open merge at the run's penetration). Per row, mean +- std over ``--seeds`` epis
 (vmapped, one program): the throughput (vehicles leaving the road per hour over the 600 s
 episode, after the env's warm-up), the mean speed of all vehicles (m/s), the share of
 vehicle-seconds on the main road below 5 m/s (the stop-and-go waves), the env's return, and
-the vehicles waiting to enter at the end. A time-space diagram of seed 0 of each row goes to
+the vehicles waiting to enter at the end (and, in ``--json``, the most vehicles present at a
+control step and the steps an arrival found no free slot, ``max_present`` / ``full_steps``:
+what ``num_slots`` must hold). A time-space diagram of seed 0 of each row goes to
 ``--figures``. ``--sumo`` adds the reference: Flow's merge network in SUMO through libsumo
 (``sumo_flow_nets.build_merge``) at ``--sumo-dt`` (0.2 s), a 100 s warm-up and 600 s measured,
 driven by SUMO's own IDM (``sumo``, ``sumo-sm1``) or the Flow way (``flow-way``, ``flow-way-sm9``:
@@ -71,6 +73,8 @@ def episodes(env, params, policy, seeds: int):
             "slow_share": jnp.sum(out["slow"]) / jnp.maximum(jnp.sum(out["main"]), 1),
             "return": jnp.sum(jnp.where(alive, out["reward"], 0.0)),
             "waiting_end": jnp.sum(state.traffic.entry.waiting),
+            "max_present": jnp.max(jnp.sum(out["active"], axis=-1)),
+            "full_steps": state.traffic.entry.full_steps,
             "collisions": state.traffic.num_collisions,
         }
         return metrics, out
@@ -111,6 +115,7 @@ HUMAN_VARIANTS = {
     "lane_change": ("human, dt 0.2 x 5, lane-change merge", {"merge_model": "lane_change"}),
     "lane_change_dt0.5": ("human, dt 0.5 x 2, lane-change merge",
                           {"merge_model": "lane_change", "dt": 0.5, "sub_steps": 2}),
+    "slots64": ("human, dt 0.2 x 5, 64 slots", {"num_slots": 64}),
     "unscaled": ("human, dt 0.2 x 5, unscaled noise", {"noise_form": "unscaled"}),
     "unscaled_long": ("human, dt 0.2 x 5, unscaled noise, 500 s warm-up",
                       {"noise_form": "unscaled", "warmup_steps": 2500}),
