@@ -12,6 +12,7 @@ import pytest
 
 from trafjax.rl import ars, es, population
 from trafjax.rl.normalize import RunningStats
+from trafjax.validation import ValidationError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tasks import PointMass  # noqa: E402
@@ -152,3 +153,77 @@ def test_vmap_over_seeds_and_lr_compiles_once(module, config):
     state_2, _ = run(jax.random.split(jax.random.PRNGKey(1), 2), swept)
     assert len(traces) == 1
     assert bool(jnp.all(jnp.isfinite(state_2.params)))
+
+
+def test_decay_schedule_hand_values():
+    """0.02 falling linearly to 0.1 x 0.02 over 11 iterations (0 .. 10), then held."""
+    schedule = population.decay_schedule(0.02, 0.1, 11)
+    got = [float(schedule(i)) for i in (0, 5, 10, 20)]
+    np.testing.assert_allclose(got, [0.02, 0.011, 0.002, 0.002], rtol=1e-5)
+    flat = population.decay_schedule(0.5, 1.0, 30)
+    assert float(flat(0)) == float(flat(29)) == 0.5
+
+
+def test_ars_step_size_follows_the_decay():
+    """At the last iteration ARS moves M (from zero) by decay x lr times its step: ||M|| after
+    the update is 0.02 x the step norm reported in the metrics."""
+    config = ars.ARSConfig(num_iterations=5, num_directions=4, top_b=4, episode_length=50,
+                           lr=0.1, decay=0.2)
+    trainer = ars.make_train(config, ENV, ENV_PARAMS)
+    state = trainer.init(jax.random.PRNGKey(0), trainer.default_hparams)
+    state = state.replace(iteration=jnp.asarray(4, jnp.int32))  # the last: lr 0.1 x 0.2
+    new, metrics = jax.jit(trainer.iteration)(state)
+    np.testing.assert_allclose(jnp.linalg.norm(new.params), 0.02 * metrics["grad_norm"],
+                               rtol=1e-5)
+
+
+def test_es_zero_init_output_is_the_zero_action():
+    config = es.ESConfig(num_iterations=2, num_directions=4, episode_length=50, hidden=(16, 8),
+                         zero_init_output=True)
+    trainer = es.make_train(config, ENV, ENV_PARAMS)
+    state = trainer.init(jax.random.PRNGKey(0), trainer.default_hparams)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (32, 2)) * 3.0
+    assert np.all(np.asarray(jax.vmap(trainer.policy(state))(obs)) == 0.0)
+    state, _ = jax.jit(trainer.iteration)(state)  # the perturbations leave zero at once
+    assert np.any(np.asarray(jax.vmap(trainer.policy(state))(obs)) != 0.0)
+
+
+def test_best_keeps_the_highest_value():
+    stats = RunningStats.create(2)
+    best = population.Best.create(jnp.zeros(3), stats)
+    seen = lambda x: stats.update(jnp.full((1, 2), x))  # noqa: E731  the stats it acted with
+    for value, params in [(1.0, 1.0), (3.0, 3.0), (2.0, 2.0), (-jnp.inf, 9.0)]:
+        best = best.update(jnp.float32(value), jnp.full(3, params), seen(params))
+    assert float(best.value) == 3.0
+    np.testing.assert_array_equal(best.params, jnp.full(3, 3.0))
+    np.testing.assert_array_equal(best.obs_stats.mean, seen(3.0).mean)
+
+
+@pytest.mark.parametrize("module, config", [
+    (ars, ars.ARSConfig(num_iterations=8, num_directions=8, top_b=4, episode_length=100, nu=0.03,
+                        lr=0.05, keep_best=True, eval_members=4)),
+    (es, es.ESConfig(num_iterations=8, num_directions=4, episode_length=100, hidden=(8,),
+                     sigma=0.1, lr=0.03, keep_best=True, eval_members=4)),
+])
+def test_keep_best_ships_the_best_evaluated_policy(module, config):
+    """With keep_best the trained policy is the unperturbed policy of the iteration with the
+    highest evaluation return, and that return is reproduced on the fixed evaluation keys."""
+    trainer, _, state, metrics = train(module, config)
+    returns = np.asarray(metrics["policy_return"])
+    assert float(state.best.value) == returns.max()
+    assert returns.max() > returns[0]  # a toy that learns: the best is not the start
+    policy = trainer.policy(state)
+    keys = state.eval_keys.reshape(-1, 2)
+
+    def episode(key):
+        return population.run_episode(ENV, ENV_PARAMS, policy, key, 100, jnp.zeros(2))[0]
+
+    np.testing.assert_allclose(jnp.mean(jax.jit(jax.vmap(episode))(keys)), returns.max(),
+                               rtol=1e-4)
+
+
+@pytest.mark.parametrize("cls", [ars.ARSConfig, es.ESConfig])
+def test_keep_best_needs_several_evaluation_episodes(cls):
+    with pytest.raises(ValidationError, match=r"^eval_members = 1: must be >= 2 with keep_best"):
+        cls(keep_best=True)
+    assert cls(keep_best=True, eval_members=2).eval_members == 2

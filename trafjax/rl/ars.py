@@ -14,10 +14,14 @@ episode (ring-v0's length) the raw max(r+, r-) would keep the directions that dr
 rings and sigma_R would measure the spread of the lengths, not of the perturbations' effects;
 centred, top b keeps the largest |r+ - r-| and sigma_R is their rms. M's output is read in
 [-1, 1] and mapped (clipped) to the action box by ``scale_action`` (for ring-v0, [-1, 1] m/s^2
-itself). The unperturbed policy is evaluated each iteration alongside (``policy_return``).
+itself). The unperturbed policy is evaluated each iteration alongside (``policy_return``, the
+mean over ``eval_members`` copies). ``decay`` lowers nu and the step size linearly to ``decay`` x
+their values over the run (``population.decay_schedule``); ``keep_best`` evaluates the
+unperturbed policy on the same episodes every iteration and makes the best of them
+(``population.Best``) the trained policy, as in ``trafjax.rl.es``.
 
 ``make_train(ARSConfig(...), env, env_params)`` returns a ``Trainer``; float config fields
-(``nu``, ``lr``) are traced hyperparameters.
+(``nu``, ``lr``, ``decay``) are traced hyperparameters.
 """
 
 from __future__ import annotations
@@ -31,8 +35,12 @@ from flax import struct
 from trafjax.rl.actions import box_bounds, scale_action
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.population import (
+    DECAY,
+    Best,
     PopulationBudget,
     antithetic_members,
+    decay_schedule,
+    eval_keys,
     evaluate_population,
     merge_perturbed_obs,
     pair_centred,
@@ -54,8 +62,11 @@ class ARSConfig(PopulationBudget):
     episode_length: int = checked(3000, POSITIVE_INT, "steps")  # ring-v0: its horizon
     nu: float = checked(0.02, POSITIVE)  # exploration noise std on M
     lr: float = checked(0.02, POSITIVE)  # step size alpha
+    decay: float = checked(1.0, DECAY)  # nu and lr at the last iteration, x their start
     normalize_obs: bool = True
     pair_baseline: bool = True  # centre the returns per pair before top b and sigma_R
+    eval_members: int = checked(1, POSITIVE_INT)  # unperturbed copies evaluated per iteration
+    keep_best: bool = False  # fixed evaluation episodes; the best evaluated policy is the result
 
     def check(self) -> None:
         super().check()
@@ -70,6 +81,8 @@ class ARSState:
     key: jnp.ndarray
     iteration: jnp.ndarray  # () int32
     hparams: dict
+    eval_keys: jnp.ndarray  # (eval_members, episodes_per_member, 2) the fixed evaluation keys
+    best: Best | None  # with keep_best: the best evaluated (M, obs_stats)
 
 
 def top_directions(r_plus, r_minus, b: int):
@@ -91,38 +104,49 @@ def make_train(config: ARSConfig, env, env_params) -> Trainer:
     space = env.action_space(env_params)
     low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
-    n, steps = config.num_directions, config.steps_per_iteration
+    n, steps, copies = config.num_directions, config.steps_per_iteration, config.eval_members
 
     def apply(m, obs_stats: RunningStats, obs):
         """Action (act_dim,) in env units of the policy matrix m at observation obs."""
         obs = obs_stats.normalize(obs) if config.normalize_obs else obs
         return scale_action(m @ obs, low, high)
 
+    def schedule(hp, name):
+        return decay_schedule(hp[name], hp["decay"], config.num_iterations)
+
     def init(key, hparams):
-        return ARSState(jnp.zeros((act_dim, obs_dim)), RunningStats.create(obs_dim), key,
-                        jnp.zeros((), jnp.int32), hparams)
+        m, stats = jnp.zeros((act_dim, obs_dim)), RunningStats.create(obs_dim)
+        return ARSState(m, stats, key, jnp.zeros((), jnp.int32), hparams,
+                        eval_keys(key, copies, config.episodes_per_member),
+                        Best.create(m, stats) if config.keep_best else None)
 
     def iteration(state: ARSState):
         hp = state.hparams
         key, k_noise, k_env = jax.random.split(state.key, 3)
         deltas = jax.random.normal(k_noise, (n,) + state.params.shape)
-        returns, moments = evaluate_population(
-            env, env_params, apply, antithetic_members(state.params, deltas, hp["nu"]),
-            state.obs_stats, population_keys(k_env, n, config.episodes_per_member),
-            config.episode_length)
-        r_plus, r_minus = returns[:n], returns[n:-1]
+        keys = population_keys(k_env, n, config.episodes_per_member, copies,
+                               state.eval_keys if config.keep_best else None)
+        members = antithetic_members(state.params, deltas, schedule(hp, "nu")(state.iteration),
+                                     copies)
+        returns, moments = evaluate_population(env, env_params, apply, members, state.obs_stats,
+                                               keys, config.episode_length)
+        r_plus, r_minus = returns[:n], returns[n:2 * n]
         if config.pair_baseline:
             r_plus, r_minus = pair_centred(r_plus, r_minus)
         step = ars_step(r_plus, r_minus, deltas, config.top_b)
-        obs_stats = (merge_perturbed_obs(state.obs_stats, moments) if config.normalize_obs
+        metrics = population_metrics(state.iteration, steps, returns, jnp.linalg.norm(step), n)
+        best = (state.best.update(metrics["policy_return"], state.params, state.obs_stats)
+                if config.keep_best else None)
+        obs_stats = (merge_perturbed_obs(state.obs_stats, moments, n) if config.normalize_obs
                      else state.obs_stats)
-        new_state = state.replace(params=state.params + hp["lr"] * step, obs_stats=obs_stats,
-                                  key=key, iteration=state.iteration + 1)
-        return new_state, population_metrics(state.iteration, steps, returns,
-                                             jnp.linalg.norm(step))
+        lr = schedule(hp, "lr")(state.iteration)
+        new_state = state.replace(params=state.params + lr * step, obs_stats=obs_stats,
+                                  key=key, iteration=state.iteration + 1, best=best)
+        return new_state, metrics
 
     def policy(state: ARSState):
-        return lambda obs: apply(state.params, state.obs_stats, obs)
+        chosen = state.best if config.keep_best else state
+        return lambda obs: apply(chosen.params, chosen.obs_stats, obs)
 
     return Trainer(init, iteration, policy, config.num_iterations, steps,
                    hyperparameters(config))

@@ -5,13 +5,20 @@ Each ES iteration perturbs the flat policy parameters theta (``jax.flatten_util.
 with ``num_directions`` antithetic pairs theta +- sigma eps_i, eps_i ~ N(0, I); rolls every member
 out for ``episodes_per_member`` fixed-length episodes in one ``vmap``; replaces the 2N returns by
 their centred ranks in [-0.5, 0.5]; estimates g = sum_i (R+_i - R-_i) eps_i / (2 N sigma); and
-hands -g to Adam with L2 weight decay. The unperturbed policy rides along as one extra member, so
-every iteration also reports its return (``policy_return``). The members of a pair see the same
-episode keys (common random numbers: same ring length, same driver noise), which takes the
-randomness of the task out of R+ - R-.
+hands -g to Adam with L2 weight decay. The unperturbed policy rides along as ``eval_members``
+extra members, so every iteration also reports its return (``policy_return``). The members of a
+pair see the same episode keys (common random numbers: same ring length, same driver noise),
+which takes the randomness of the task out of R+ - R-.
+
+Options for a task whose zero action is a strong local optimum (ring-v0 charges 4 |a| for the
+commanded acceleration): ``zero_init_output`` starts from the zero action exactly (the policy's
+last layer is all zeros, so the box centre is its action everywhere); ``decay`` lowers sigma and
+Adam's step size linearly to ``decay`` x their values over the run (``population.decay_schedule``);
+``keep_best`` evaluates the unperturbed policy on the same ``eval_members`` episodes every
+iteration and makes the best of them (``population.Best``) the trained policy.
 
 ``make_train(ESConfig(...), env, env_params)`` returns a ``Trainer``; float config fields
-(``sigma``, ``lr``, ``l2_coef``) are traced hyperparameters.
+(``sigma``, ``lr``, ``l2_coef``, ``decay``) are traced hyperparameters.
 """
 
 from __future__ import annotations
@@ -28,8 +35,12 @@ from trafjax.rl import networks as nets
 from trafjax.rl.actions import box_bounds, scale_action
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.population import (
+    DECAY,
+    Best,
     PopulationBudget,
     antithetic_members,
+    decay_schedule,
+    eval_keys,
     evaluate_population,
     merge_perturbed_obs,
     population_keys,
@@ -54,9 +65,13 @@ class ESConfig(PopulationBudget):
     sigma: float = checked(0.02, POSITIVE)  # parameter noise std
     lr: float = checked(0.01, POSITIVE)  # Adam step size
     l2_coef: float = checked(0.005, NON_NEGATIVE)  # weight decay (added to the descent direction)
+    decay: float = checked(1.0, DECAY)  # sigma and lr at the last iteration, x their start
     hidden: tuple[int, ...] = checked((100, 50, 25), POSITIVE_INT, "units")
     activation: nets.Activation = "tanh"
     normalize_obs: bool = True
+    zero_init_output: bool = False  # last layer all zeros: the initial policy is the zero action
+    eval_members: int = checked(1, POSITIVE_INT)  # unperturbed copies evaluated per iteration
+    keep_best: bool = False  # fixed evaluation episodes; the best evaluated policy is the result
 
 
 @struct.dataclass
@@ -67,6 +82,8 @@ class ESState:
     key: jnp.ndarray
     iteration: jnp.ndarray  # () int32
     hparams: dict
+    eval_keys: jnp.ndarray  # (eval_members, episodes_per_member, 2) the fixed evaluation keys
+    best: Best | None  # with keep_best: the best evaluated (params, obs_stats)
 
 
 def centered_ranks(x):
@@ -87,45 +104,58 @@ def make_train(config: ESConfig, env, env_params) -> Trainer:
     space = env.action_space(env_params)
     low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
-    net = nets.MLP(config.hidden, act_dim, config.activation, out_scale=OUT_INIT_SCALE)
+    out_scale = 0.0 if config.zero_init_output else OUT_INIT_SCALE
+    net = nets.MLP(config.hidden, act_dim, config.activation, out_scale=out_scale)
     _, unravel = ravel_pytree(net.init(jax.random.PRNGKey(0), jnp.zeros((obs_dim,))))
-    n, steps = config.num_directions, config.steps_per_iteration
+    n, steps, copies = config.num_directions, config.steps_per_iteration, config.eval_members
 
     def apply(theta, obs_stats: RunningStats, obs):
         """Action (act_dim,) in env units of the flat parameters theta at observation obs."""
         obs = obs_stats.normalize(obs) if config.normalize_obs else obs
         return scale_action(jnp.tanh(net.apply(unravel(theta), obs)), low, high)
 
+    def schedule(hp, name):
+        return decay_schedule(hp[name], hp["decay"], config.num_iterations)
+
     def optimizer(hp):
-        return optax.chain(optax.add_decayed_weights(hp["l2_coef"]), optax.adam(hp["lr"]))
+        return optax.chain(optax.add_decayed_weights(hp["l2_coef"]),
+                           optax.adam(schedule(hp, "lr")))
 
     def init(key, hparams):
+        eval_stream = eval_keys(key, copies, config.episodes_per_member)
         k_net, key = jax.random.split(key)
         theta, _ = ravel_pytree(net.init(k_net, jnp.zeros((obs_dim,))))
-        return ESState(theta, optimizer(hparams).init(theta), RunningStats.create(obs_dim), key,
-                       jnp.zeros((), jnp.int32), hparams)
+        stats = RunningStats.create(obs_dim)
+        return ESState(theta, optimizer(hparams).init(theta), stats, key,
+                       jnp.zeros((), jnp.int32), hparams, eval_stream,
+                       Best.create(theta, stats) if config.keep_best else None)
 
     def iteration(state: ESState):
         hp = state.hparams
+        sigma = schedule(hp, "sigma")(state.iteration)
         key, k_noise, k_env = jax.random.split(state.key, 3)
         noise = jax.random.normal(k_noise, (n, state.params.shape[0]))
+        keys = population_keys(k_env, n, config.episodes_per_member, copies,
+                               state.eval_keys if config.keep_best else None)
         returns, moments = evaluate_population(
-            env, env_params, apply, antithetic_members(state.params, noise, hp["sigma"]),
-            state.obs_stats, population_keys(k_env, n, config.episodes_per_member),
-            config.episode_length)
-        ranks = centered_ranks(returns[:-1])
-        grad = antithetic_gradient(ranks[:n], ranks[n:], noise, hp["sigma"])
+            env, env_params, apply, antithetic_members(state.params, noise, sigma, copies),
+            state.obs_stats, keys, config.episode_length)
+        ranks = centered_ranks(returns[:2 * n])
+        grad = antithetic_gradient(ranks[:n], ranks[n:], noise, sigma)
         updates, opt_state = optimizer(hp).update(-grad, state.opt_state, state.params)
-        obs_stats = (merge_perturbed_obs(state.obs_stats, moments) if config.normalize_obs
+        metrics = population_metrics(state.iteration, steps, returns, jnp.linalg.norm(grad), n)
+        best = (state.best.update(metrics["policy_return"], state.params, state.obs_stats)
+                if config.keep_best else None)
+        obs_stats = (merge_perturbed_obs(state.obs_stats, moments, n) if config.normalize_obs
                      else state.obs_stats)
         new_state = state.replace(params=optax.apply_updates(state.params, updates),
                                   opt_state=opt_state, obs_stats=obs_stats, key=key,
-                                  iteration=state.iteration + 1)
-        return new_state, population_metrics(state.iteration, steps, returns,
-                                             jnp.linalg.norm(grad))
+                                  iteration=state.iteration + 1, best=best)
+        return new_state, metrics
 
     def policy(state: ESState):
-        return lambda obs: apply(state.params, state.obs_stats, obs)
+        chosen = state.best if config.keep_best else state
+        return lambda obs: apply(chosen.params, chosen.obs_stats, obs)
 
     return Trainer(init, iteration, policy, config.num_iterations, steps,
                    hyperparameters(config))

@@ -1,7 +1,9 @@
 """What the population methods (ES, ``trafjax.rl.es``, and ARS, ``trafjax.rl.ars``) share:
 the env-step budget of an iteration, antithetic members with common-random-number episode keys,
-batched fixed-length episodes, and observation statistics from the visited states (``Moments``
-merged into ``RunningStats``)."""
+batched fixed-length episodes, observation statistics from the visited states (``Moments``
+merged into ``RunningStats``), the linear decay of noise and step size over the run
+(``decay_schedule``) and the best unperturbed policy seen on fixed evaluation episodes
+(``Best``, ``eval_keys``)."""
 
 from __future__ import annotations
 
@@ -9,20 +11,39 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
 from trafjax.rl.normalize import RunningStats
 from trafjax.rl.trainer import AlgorithmConfig
+from trafjax.validation import Range, fail
+
+DECAY = Range(0.0, 1.0, low_open=True)
+"""Range of a config's ``decay`` (the final fraction of noise and step size): (0, 1]."""
 
 
 class PopulationBudget(AlgorithmConfig):
     """Mixin for population configs (``num_directions`` antithetic pairs, ``episodes_per_member``
-    episodes of ``episode_length`` steps): env steps per iteration."""
+    episodes of ``episode_length`` steps, ``eval_members`` rows of the unperturbed policy,
+    ``keep_best``): env steps per iteration, and keep_best's need of fixed evaluation episodes."""
 
     @property
     def steps_per_iteration(self) -> int:
         return population_steps(self.num_directions, self.episodes_per_member,
                                 self.episode_length)
+
+    def check(self) -> None:
+        super().check()
+        if self.keep_best and self.eval_members < 2:
+            raise fail("eval_members", self.eval_members, ">= 2 with keep_best (the best is "
+                       "chosen on the mean over these fixed episodes)")
+
+
+def decay_schedule(value, decay, num_iterations: int):
+    """``value`` at iteration 0, falling linearly to ``value * decay`` at the last iteration
+    (``num_iterations - 1``) and held there: an optax schedule of the iteration (or optimiser
+    step) count. ``value`` and ``decay`` may be traced."""
+    return optax.linear_schedule(value, value * decay, max(num_iterations - 1, 1))
 
 
 def population_steps(num_directions: int, episodes_per_member: int, episode_length: int) -> int:
@@ -67,16 +88,19 @@ def update_obs_stats(stats: RunningStats, moments: Moments) -> RunningStats:
     return RunningStats(mean, m2 / total, total)
 
 
-def merge_perturbed_obs(stats: RunningStats, moments: Moments) -> RunningStats:
-    """``stats`` updated with the observations of the 2N perturbed members, from the (2N + 1, E)
-    ``moments`` of ``evaluate_population`` (the unperturbed member, last, is left out)."""
-    return update_obs_stats(stats, jax.tree.map(lambda m: m[:-1], moments).total())
+def merge_perturbed_obs(stats: RunningStats, moments: Moments,
+                        num_directions: int) -> RunningStats:
+    """``stats`` updated with the observations of the 2N perturbed members, from the (2N + C, E)
+    ``moments`` of ``evaluate_population`` (the C unperturbed copies, last, are left out)."""
+    return update_obs_stats(
+        stats, jax.tree.map(lambda m: m[:2 * num_directions], moments).total())
 
 
-def antithetic_members(center, noise, scale):
-    """Members [center + scale noise_i (N), center - scale noise_i (N), center]: (2N + 1, ...)
-    from ``center`` (...) and ``noise`` (N, ...)."""
-    return jnp.concatenate([center + scale * noise, center - scale * noise, center[None]])
+def antithetic_members(center, noise, scale, copies: int = 1):
+    """Members [center + scale noise_i (N), center - scale noise_i (N), center x copies]:
+    (2N + copies, ...) from ``center`` (...) and ``noise`` (N, ...)."""
+    return jnp.concatenate([center + scale * noise, center - scale * noise,
+                            jnp.repeat(center[None], copies, axis=0)])
 
 
 def pair_centred(r_plus, r_minus):
@@ -88,13 +112,49 @@ def pair_centred(r_plus, r_minus):
     return half, -half
 
 
-def population_keys(key, num_directions: int, episodes_per_member: int):
-    """Episode keys (2N + 1, E) matching ``antithetic_members``: the two members of pair i share
-    row i (common random numbers); the last row, for the unperturbed policy, is its own."""
+def population_keys(key, num_directions: int, episodes_per_member: int, copies: int = 1,
+                    center=None):
+    """Episode keys (2N + C, E) matching ``antithetic_members``: the two members of pair i share
+    row i (common random numbers); the last C = ``copies`` rows, for the unperturbed policy, are
+    fresh, or ``center`` (C, E) where given (the fixed ``eval_keys``)."""
     k_pairs, k_center = jax.random.split(key)
     pairs = jax.random.split(k_pairs, (num_directions, episodes_per_member))
-    center = jax.random.split(k_center, (1, episodes_per_member))
+    if center is None:
+        center = jax.random.split(k_center, (copies, episodes_per_member))
     return jnp.concatenate([pairs, pairs, center])
+
+
+EVAL_STREAM = 0x5EED
+"""What ``eval_keys`` folds into a run's key: the evaluation keys are a stream of their own, and
+the run's other draws are those of a run without them."""
+
+
+def eval_keys(key, eval_members: int, episodes_per_member: int):
+    """Fixed evaluation keys (C, E) for the C copies of the unperturbed policy, drawn once per
+    run from ``key`` folded with ``EVAL_STREAM``, so that the policies of different iterations
+    are compared on the same episodes."""
+    return jax.random.split(jax.random.fold_in(key, EVAL_STREAM),
+                            (eval_members, episodes_per_member))
+
+
+@struct.dataclass
+class Best:
+    """The unperturbed policy with the highest mean return on the fixed evaluation episodes so
+    far: its parameters, the observation statistics it acted with, and that return."""
+
+    params: jnp.ndarray
+    obs_stats: RunningStats
+    value: jnp.ndarray  # () mean evaluation return; -inf before the first evaluation
+
+    @classmethod
+    def create(cls, params, obs_stats: RunningStats) -> Best:
+        return cls(params, obs_stats, jnp.asarray(-jnp.inf, jnp.float32))
+
+    def update(self, value, params, obs_stats: RunningStats) -> Best:
+        """Keep (params, obs_stats) if their evaluation return ``value`` beats the best."""
+        better = value > self.value
+        return jax.tree.map(lambda new, old: jnp.where(better, new, old),
+                            Best(params, obs_stats, jnp.asarray(value, jnp.float32)), self)
 
 
 def run_episode(env, env_params, act: Callable, key, length: int, shift):
@@ -137,9 +197,11 @@ def evaluate_population(env, env_params, apply: Callable, members, obs_stats: Ru
     return returns.mean(axis=1), moments
 
 
-def population_metrics(iteration, steps_per_iteration: int, returns, grad_norm):
-    """Metrics of one iteration from the (2N + 1,) member returns of ``antithetic_members``."""
+def population_metrics(iteration, steps_per_iteration: int, returns, grad_norm,
+                       num_directions: int):
+    """Metrics of one iteration from the (2N + C,) member returns of ``antithetic_members``:
+    ``policy_return`` is the mean over the C unperturbed copies."""
     return {"env_steps": (iteration + 1) * steps_per_iteration,
-            "mean_return": jnp.mean(returns[:-1]),
-            "policy_return": returns[-1],
+            "mean_return": jnp.mean(returns[:2 * num_directions]),
+            "policy_return": jnp.mean(returns[2 * num_directions:]),
             "grad_norm": grad_norm}
