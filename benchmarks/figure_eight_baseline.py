@@ -33,7 +33,7 @@ SENSITIVITY = [  # (label, env options, crossing overrides)
 
 def human_episodes(episodes: int, seed: int, options: dict, crossing: dict) -> dict:
     """All-human figureeight0 episodes -> the row's statistics."""
-    env, params = make("figureeight0-v0", av_controller="human", **options)
+    env, params = make("figureeight0-v0", controller="human", **options)
     params = params.replace(crossing=params.crossing.replace(**crossing))
     env.check_params(params)
     zero = jnp.zeros(env.action_space(params).shape)

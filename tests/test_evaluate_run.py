@@ -1,14 +1,19 @@
 """``python -m trafjax.evaluate --run DIR``: every traffic run folder, flat or hierarchical, one
 JSON object per training seed against the same episodes with the AVs driving as humans."""
 
+import dataclasses
 import functools
 import json
 
+import jax
 import numpy as np
 import pytest
 from experiment_files import TINY_CHER, TINY_PPO_RING
 
 from trafjax import evaluate, train
+from trafjax.envs import make, registered
+from trafjax.envs.traffic import HasHumanBaseline
+from trafjax.validation import ValidationError
 
 RUNS = {"ppo_ring": TINY_PPO_RING.format(total_steps=640),
         "cher_ring": TINY_CHER.format(env="ring-hrl-v0", seeds=2, env_options="")}
@@ -66,3 +71,24 @@ def test_lengths_are_refused_off_the_ring_and_bad_runs_are_one_line(trained, tmp
     with pytest.raises(SystemExit):
         evaluate.main(["--run", str(run), "--lengths", "50"])
     assert "22 vehicles" in capsys.readouterr().err
+
+
+def test_every_av_traffic_env_declares_its_human_baseline():
+    """``evaluate --run`` finds the baseline through the declared ``HasHumanBaseline``, on the
+    envs that switch their AVs by ``controller`` (TrafficEnv, imitation) as on those that do by
+    ``av_controller`` (the rings, the figure eight); the grids' agent is the lights (no AVs)."""
+    for name in registered():
+        if name.startswith(("ant-", "grid")):
+            continue
+        env, _ = make(name)
+        assert isinstance(env, HasHumanBaseline), name
+        field = env.human_field
+        twin = evaluate.human_twin(env)
+        assert getattr(twin, field) == "human" and getattr(env, field) != "human"
+        assert dataclasses.replace(twin, **{field: getattr(env, field)}) == env
+    for name in ("merge0-v0", "figureeight0-v0"):  # the twin's network is built outside jit
+        env, params = make(name)
+        jax.eval_shape(evaluate.human_twin(env).reset, jax.random.PRNGKey(0), params)
+    grid, _ = make("grid0-v0")
+    with pytest.raises(ValidationError, match="grid0-v0 has no human baseline"):
+        evaluate.human_twin(grid)

@@ -41,6 +41,7 @@ import numpy as np
 from trafjax import compile_cache
 from trafjax.envs import make, registered
 from trafjax.envs.ring import RingEnv, RingParams
+from trafjax.envs.traffic import HasHumanBaseline
 from trafjax.rl.trainer import policy_episode
 from trafjax.sim import energy, metrics, models, plot, scenarios
 from trafjax.sim.step import Frame
@@ -204,11 +205,13 @@ def episode_mean_speed(env, params, policy, key):
 
 
 def human_twin(env):
-    """The same env with the AVs driving as humans after the warm-up: with the same params and
-    keys its episodes are the trained policy's episodes without the policy."""
-    if "av_controller" not in {f.name for f in dataclasses.fields(env)}:
-        raise ValidationError(f"{env.name} has no human baseline (no av_controller option)")
-    return dataclasses.replace(env, av_controller="human")
+    """The same env with the AVs driving as humans after the warm-up (``HasHumanBaseline``):
+    with the same params and keys its episodes are the trained policy's episodes without the
+    policy."""
+    if not isinstance(env, HasHumanBaseline):
+        raise ValidationError(f"{env.name} has no human baseline (it does not declare "
+                              "HasHumanBaseline)")
+    return env.human_twin()
 
 
 def ring_at(params, length: int):

@@ -15,11 +15,15 @@ figureeight1 7 and 7 interleaved, figureeight2 14 AVs. Episodes start at rest, e
 
 Humans are Flow's benchmark drivers: IDM (v0 30, T 1, a 1, b 1.5, delta 4, s0 2) with
 acceleration noise N(0, 0.2) added unscaled, as in the 2018 Flow that produced Table 3.1
-(``noise_form="unscaled"``). ``av_controller="human"`` drives the AV slots as humans and
+(``noise_form="unscaled"``). ``controller="human"`` drives the AV slots as humans and
 ignores the action: the all-human baseline of Table 3.1 on the same episode. Note that Table 3.1
 reports Flow's *evaluation* return, the per-step mean speed of all vehicles averaged over the
 episode (m/s; ``AccelEnv.compute_reward`` with ``evaluate = True``), which is ``info["mean_speed"]``
 here; the training reward is eq. 3.3.
+
+The env is a ``TrafficEnv`` (``trafjax.envs.traffic``: warm-up, crash handling, truncation and
+the info dict are the shared ones) whose simulator steps go through the crossing
+(``CrossingLoop.step``); ``info`` adds ``crossing_conflicts``.
 
 Bad input: ``check_params`` refuses params the loop cannot run (``CrossingLoop.check_params``);
 non-finite actions are read by ``finite_action`` and counted in ``info["invalid_actions"]``; a
@@ -31,14 +35,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
+from trafjax.envs.base import Box
 from trafjax.envs.rewards import desired_velocity_reward
-from trafjax.sim import metrics
+from trafjax.envs.traffic import Controller, TrafficEnv, TrafficEnvState
 from trafjax.sim.crossing import (
     CrossingLoop,
     CrossingLoopParams,
@@ -47,9 +50,8 @@ from trafjax.sim.crossing import (
     figure_eight,
     with_radius,
 )
-from trafjax.sim.scenarios import Scenario
 from trafjax.sim.state import TrafficState
-from trafjax.sim.step import AVController, SimParams
+from trafjax.sim.step import SimParams, Simulator
 from trafjax.validation import (
     NON_NEGATIVE_INT,
     POSITIVE,
@@ -77,102 +79,93 @@ class FigureEightParams(Validated):
         return with_radius(CrossingLoopParams(sim=self.sim, crossing=self.crossing), self.radius)
 
 
-@struct.dataclass
-class FigureEightState:
-    traffic: TrafficState
-    t: jnp.ndarray  # () int32, control steps since the reset
-
-
 @dataclasses.dataclass(frozen=True)
-class FigureEightEnv(Env):
+class FigureEightEnv(TrafficEnv):
     """Static shape of the figure-eight task (defaults: figureeight0)."""
 
     num_vehicles: int = checked(14, Range(2, 200, integer=True))
     num_av: int = checked(1, POSITIVE_INT)  # <= num_vehicles, spread evenly over the slots
     horizon: int = checked(1500, POSITIVE_INT)
     warmup_steps: int = checked(0, NON_NEGATIVE_INT)  # all-human steps inside reset
-    av_controller: AVController = "external"
+    controller: Controller = "policy"
     noise_form: str = "unscaled"
     name: str = "figureeight0-v0"
+    sub_steps = 1  # one simulator step per action
+    exit_window = 1  # a closed loop: no vehicle leaves
 
     def __post_init__(self):
         validate(self)
         if not self.num_av <= self.num_vehicles:
             raise fail("num_av", self.num_av, f"an integer in [1, {self.num_vehicles}]")
+        self.check_static()
+
+    @property
+    def max_av(self) -> int:
+        return self.num_av
+
+    def build(self):
+        return self.loop.scenario, self._loop_built[1].sim
 
     @functools.cached_property
-    def _built(self) -> tuple[CrossingLoop, CrossingLoopParams]:
-        return figure_eight(self.num_vehicles, self.num_av, av_controller=self.av_controller,
+    def _loop_built(self) -> tuple[CrossingLoop, CrossingLoopParams]:
+        av_controller = "external" if self.controller == "policy" else "human"
+        return figure_eight(self.num_vehicles, self.num_av, av_controller=av_controller,
                             noise_form=self.noise_form)
 
     @property
     def loop(self) -> CrossingLoop:
-        return self._built[0]
-
-    @property
-    def scenario(self) -> Scenario:
-        return self.loop.scenario
+        return self._loop_built[0]
 
     @property
     def av_slots(self) -> np.ndarray:
         return np.flatnonzero(self.scenario.av_mask())
 
     def default_params(self) -> FigureEightParams:
-        _, loop_params = self._built
+        _, loop_params = self._loop_built
         sim = loop_params.sim.replace(av_accel_min=-3.0, av_accel_max=3.0)
         return FigureEightParams(sim=sim, crossing=loop_params.crossing)
+
+    def sim_params(self, params: FigureEightParams) -> SimParams:
+        return params.loop().sim
 
     def check_params(self, params: FigureEightParams) -> None:
         validate(params)
         self.loop.check_params(params.loop())
 
+    def initial_traffic(self, params: FigureEightParams) -> TrafficState:
+        return self.loop.init(params.loop())
+
+    def advance(self, sim: Simulator, params: FigureEightParams, traffic, key, av_accel):
+        return self.loop.step(params.loop(), traffic, key, av_accel, sim=sim)
+
     def observation_space(self, params) -> Box:
         return Box(np.float32(0.0), np.float32(np.inf), (2 * self.num_vehicles,))
 
-    def action_space(self, params) -> Box:
-        lo, hi = params.sim.av_accel_min, params.sim.av_accel_max
-        return Box(np.float32(lo), np.float32(hi), (self.num_av,))
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        return (self.num_av,)
 
-    def reset(self, key, params: FigureEightParams):
-        loop_params = params.loop()
-        warmup = self.scenario.sim.replace(controllers=("human",))
+    def action_bounds(self, params) -> tuple:
+        return params.sim.av_accel_min, params.sim.av_accel_max
 
-        def body(traffic, k):
-            return self.loop.step(loop_params, traffic, k, sim=warmup), None
+    def control(self, params, state: TrafficEnvState, action):
+        """Action entry i drives the i-th AV slot (in slot order)."""
+        return state.traffic, jnp.zeros(self.num_vehicles).at[self.av_slots].set(action)
 
-        traffic, _ = jax.lax.scan(body, self.loop.init(loop_params),
-                                  jax.random.split(key, self.warmup_steps))
-        state = FigureEightState(traffic=traffic.replace(time=jnp.zeros_like(traffic.time)),
-                                 t=jnp.zeros((), jnp.int32))
-        return self.observe(params, state), state
-
-    def observe(self, params: FigureEightParams, state: FigureEightState):
+    def observe(self, params: FigureEightParams, state: TrafficEnvState):
         s = state.traffic
-        length = params.loop().sim.road.length
+        length = self.sim_params(params).road.length
         return jnp.concatenate([s.speed / params.obs_speed_scale,
                                 s.position / length]).astype(jnp.float32)
 
-    def step(self, key, state: FigureEightState, action, params: FigureEightParams):
-        loop_params = params.loop()
-        command, bad_actions = finite_action(action, params.sim.av_accel_min,
-                                             params.sim.av_accel_max)
-        av_accel = jnp.zeros(self.num_vehicles).at[self.av_slots].set(command)
-        traffic = self.loop.step(loop_params, state.traffic, key, av_accel)
-        state = state.replace(traffic=traffic, t=state.t + 1)
-        terminated = jnp.any(traffic.collided) | traffic.invalid
-        reward = desired_velocity_reward(traffic.speed, traffic.active, params.target_speed)
-        obs, reward = invalid_outcome(traffic.invalid, self.observe(params, state),
-                                      jnp.where(terminated, 0.0, reward))
-        truncated = (state.t >= self.horizon) & ~terminated
-        info = {
-            "mean_speed": metrics.mean_speed(traffic.speed, traffic.active),
-            "collisions": traffic.num_collisions,
-            "crossing_conflicts": conflicts(loop_params.crossing, traffic,
-                                            loop_params.sim.road.length),
-            "numerically_invalid": traffic.invalid,
-            "invalid_actions": bad_actions,
-        }
-        return obs, state, reward, terminated, truncated, info
+    def reward(self, params: FigureEightParams, state: TrafficEnvState, action):
+        s = state.traffic
+        return desired_velocity_reward(s.speed, s.active, params.target_speed)
+
+    def extra_info(self, params: FigureEightParams, state: TrafficEnvState) -> dict:
+        loop = params.loop()
+        return {"crossing_conflicts": conflicts(loop.crossing, state.traffic,
+                                                loop.sim.road.length)}
 
 
 @dataclasses.dataclass(frozen=True)

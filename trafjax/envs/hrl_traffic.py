@@ -31,6 +31,7 @@ from flax import struct
 
 from trafjax.envs.base import Box, Env, finite_action
 from trafjax.envs.ring import VariableLengthRing, check_length_range
+from trafjax.envs.traffic import HumanTwinByField
 from trafjax.sim import controllers, metrics
 from trafjax.sim.scenarios import Scenario, open_road, ring
 from trafjax.sim.state import AV, TrafficState
@@ -159,7 +160,7 @@ class RingHRLState:
 
 
 @dataclasses.dataclass(frozen=True)
-class RingHRLEnv(GoalSpeedSpaces, VariableLengthRing, Env):
+class RingHRLEnv(GoalSpeedSpaces, VariableLengthRing, HumanTwinByField, Env):
     """``ring-hrl-v0``: the Ch. 4.9 ring for hierarchical RL.
 
     22 vehicles (21 IDM humans a 1.3, b 2.0, noise 0.2 with sqrt(dt) scaling, 1 AV) on a ring whose
@@ -186,6 +187,7 @@ class RingHRLEnv(GoalSpeedSpaces, VariableLengthRing, Env):
     noise_form: str = "sqrt_dt"
     av_controller: str = "external"  # "human": the all-human baseline (actions are ignored)
     name: str = "ring-hrl-v0"
+    human_field = "av_controller"  # HasHumanBaseline: the twin's AVs drive as humans
 
     def __post_init__(self):
         validate(self)
@@ -279,7 +281,7 @@ class HighwayHRLState:
 
 
 @dataclasses.dataclass(frozen=True)
-class HighwayHRLEnv(GoalSpeedSpaces, Env):
+class HighwayHRLEnv(GoalSpeedSpaces, HumanTwinByField, Env):
     """``highway-hrl-v0``: the Ch. 4.9 single-lane highway for hierarchical RL.
 
     Open road of 2500 m at 30 m/s plus a 300 m downstream segment at 6 m/s (2800 m), fed
@@ -307,6 +309,7 @@ class HighwayHRLEnv(GoalSpeedSpaces, Env):
     noise_form: str = "sqrt_dt"
     av_controller: str = "external"  # "human": the all-human baseline (actions are ignored)
     name: str = "highway-hrl-v0"
+    human_field = "av_controller"  # HasHumanBaseline: the twin's AVs drive as humans
 
     def __post_init__(self):
         validate(self)

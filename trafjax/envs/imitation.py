@@ -37,6 +37,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
+from trafjax.envs.traffic import HumanTwinByField
 from trafjax.sim import energy, experts, models
 from trafjax.sim.segment_speeds import window_mean_speed
 from trafjax.sim.state import AV, TrafficState
@@ -108,7 +109,7 @@ def lag_steps(seconds, dt):
     return jnp.clip(jnp.round(seconds / dt).astype(jnp.int32), 1, HISTORY_STEPS - 1)
 
 
-class ImitationEnv(Env):
+class ImitationEnv(HumanTwinByField, Env):
     """Base of the imitation envs. Subclasses (frozen dataclasses) give ``controller``,
     ``expert``, ``temporal``, ``max_av``, ``horizon`` and: ``rows(state, params)`` -> (slots
     (max_av,), valid (max_av,)), ``segment_profile(state, params)`` -> (positions, speeds),

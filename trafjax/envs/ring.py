@@ -25,6 +25,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
+from trafjax.envs.traffic import HumanTwinByField
 from trafjax.sim import metrics
 from trafjax.sim.scenarios import Scenario, check_ring_fits, ring
 from trafjax.sim.state import TrafficState
@@ -123,7 +124,7 @@ class VariableLengthRing:
 
 
 @dataclasses.dataclass(frozen=True)
-class RingEnv(VariableLengthRing, Env):
+class RingEnv(VariableLengthRing, HumanTwinByField, Env):
     """Static shape of the ring task. ``av_controller`` other than ``external`` makes the AV run
     a built-in controller after the warm-up (the action is then ignored): this is how the
     hand-crafted controllers are evaluated on exactly the same task."""
@@ -137,6 +138,7 @@ class RingEnv(VariableLengthRing, Env):
     human_model: str = "idm"
     pi_history_steps: int = checked(380, POSITIVE_INT)
     name: str = "ring-v0"
+    human_field = "av_controller"  # HasHumanBaseline: the twin's AVs drive as humans
 
     def __post_init__(self):
         validate(self)

@@ -23,16 +23,18 @@ A subclass (a frozen dataclass) gives the static fields ``horizon``, ``warmup_st
 ``sub_steps``, ``max_av``, ``exit_window`` and ``controller`` (``"policy"``: the action drives
 the AVs; ``"human"``: every AV drives as a human and the action is ignored, the baseline on the
 same episode), a ``build()`` -> (Scenario, SimParams), params holding the simulator's as
-``sim``, and ``observe``, ``reward``, ``action_bounds``, ``control`` (and optionally ``adjust``).
+``sim`` (or ``sim_params``), and ``observe``, ``reward``, ``action_shape``, ``action_bounds``,
+``control`` (and optionally ``adjust``, ``initial_traffic``, ``advance``, ``extra_info``).
 
-The capability protocols (``HasHorizon``, ``HasScenario``) are what the runner, the CLIs and the
-learners test for (``isinstance``), instead of probing attributes.
+The capability protocols (``HasHorizon``, ``HasScenario``, ``HasHumanBaseline``) are what the
+runner, the CLIs and the learners test for (``isinstance``), instead of probing attributes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import Literal, Protocol, runtime_checkable
+from typing import ClassVar, Literal, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -64,6 +66,27 @@ class HasScenario(Protocol):
 
     @property
     def scenario(self) -> Scenario: ...
+
+
+@runtime_checkable
+class HasHumanBaseline(Protocol):
+    """An env with an all-human baseline: ``human_twin()`` is the same env with every AV
+    driving as a human and the action ignored, so that with the same params and keys its
+    episodes are the policy's episodes without the policy (what ``evaluate --run`` compares
+    with)."""
+
+    def human_twin(self): ...
+
+
+class HumanTwinByField:
+    """``HasHumanBaseline`` for a frozen-dataclass env whose static field ``human_field`` (a
+    class attribute naming it: ``controller`` by default, ``av_controller`` on the ring tasks)
+    picks who drives the AVs: the twin sets it to ``"human"``."""
+
+    human_field: ClassVar[str] = "controller"
+
+    def human_twin(self):
+        return dataclasses.replace(self, **{self.human_field: "human"})
 
 
 def fixed_horizon(env) -> int | None:
@@ -112,7 +135,7 @@ def refill_rows(traffic: TrafficState, rows, row_position, eligible):
     return rows, position
 
 
-class TrafficEnv(Env):
+class TrafficEnv(HumanTwinByField, Env):
     """Base of the traffic benchmark envs (see the module docstring)."""
 
     horizon: int
@@ -127,6 +150,8 @@ class TrafficEnv(Env):
         validate(self)
         if self.controller not in ("policy", "human"):
             raise fail("controller", self.controller, "one of policy, human")
+        _ = self._built  # build the network now: a copy made under a jit trace could not
+
 
     # -- what a subclass gives -------------------------------------------------------------
     def build(self) -> tuple[Scenario, SimParams]:
@@ -161,6 +186,15 @@ class TrafficEnv(Env):
         """Env rules applied after every simulator step (default: none)."""
         return traffic
 
+    def initial_traffic(self, params) -> TrafficState:
+        """The traffic an episode starts from, before the warm-up (default: ``Scenario.init``)."""
+        return self.scenario.init(self.sim_params(params))
+
+    def advance(self, sim: Simulator, params, traffic: TrafficState, key, av_accel):
+        """One simulator step of ``sim`` (default: ``Simulator.step``; an env whose network
+        adds rules of its own, such as a crossing, steps through them here)."""
+        return sim.step(self.sim_params(params), traffic, key, av_accel)
+
     def eligible(self, params, traffic: TrafficState) -> jnp.ndarray:
         """(N,) bool: slots an agent row may hold (default: active AVs)."""
         return traffic.active & (traffic.kind == AV)
@@ -190,8 +224,7 @@ class TrafficEnv(Env):
 
     def _sim_step(self, sim: Simulator, params, state: TrafficEnvState, key, av_accel):
         before = state.traffic.num_exited
-        traffic = self.adjust(params, sim.step(self.sim_params(params), state.traffic, key,
-                                               av_accel))
+        traffic = self.adjust(params, self.advance(sim, params, state.traffic, key, av_accel))
         exits = state.exits.at[state.sim_steps % self.exit_window].set(
             traffic.num_exited - before)
         return state.replace(traffic=traffic, exits=exits, sim_steps=state.sim_steps + 1)
@@ -203,7 +236,7 @@ class TrafficEnv(Env):
 
     def reset(self, key, params):
         n = self.scenario.num_slots
-        traffic = self.adjust(params, self.scenario.init(self.sim_params(params)))
+        traffic = self.adjust(params, self.initial_traffic(params))
         state = TrafficEnvState(
             traffic=traffic, t=jnp.zeros((), jnp.int32),
             rows=jnp.full(self.max_av, n, jnp.int32), row_position=jnp.zeros(self.max_av),
