@@ -23,10 +23,8 @@ the load time).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import time
-from pathlib import Path
 
 import jax
 
@@ -50,18 +48,9 @@ def sumo_network(name: str) -> str | None:
 
 def sumo_rows(names, episodes: int) -> dict[tuple[str, str], dict]:
     """(network, way) -> the SUMO / Flow-way row of every network that ``names`` run on."""
-    nets = _load_sumo_nets()
+    import sumo_flow_nets as nets  # the sibling script (benchmarks/ is on the path); libsumo
     networks = dict.fromkeys(n for n in map(sumo_network, names) if n is not None)
     return {(r["network"], r["way"]): r for r in nets.rows(networks, episodes)}
-
-
-def _load_sumo_nets():
-    """Import the sibling script ``benchmarks/sumo_flow_nets.py``."""
-    path = Path(__file__).with_name("sumo_flow_nets.py")
-    spec = importlib.util.spec_from_file_location("sumo_flow_nets", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def rollout_fn(env, params, batch: int, steps: int):

@@ -34,20 +34,11 @@ import argparse
 import importlib.util
 import json
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
 from trafjax.sim import scenarios
-
-
-def _load(name: str):
-    """Import the sibling script ``benchmarks/<name>.py`` (``benchmarks`` is not a package)."""
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _networks():
@@ -112,8 +103,10 @@ def trafjax_rows(name: str, scenario, params, warmup_s: float, batches, steps: i
 def sumo_row(name: str, edges, inflow: float, speed: float, idm: dict, dt: float,
              warmup_s: float, steps: int) -> dict:
     """SUMO's row on the same road (``sumo_multilane.sumo_open_road_throughput``)."""
-    r = _load("sumo_multilane").sumo_open_road_throughput(edges, inflow, speed, idm, dt,
-                                                          round(warmup_s / dt), steps)
+    import sumo_multilane  # a sibling script (benchmarks/ is on the path); needs libsumo
+
+    r = sumo_multilane.sumo_open_road_throughput(edges, inflow, speed, idm, dt,
+                                                 round(warmup_s / dt), steps)
     return {"engine": "sumo", "network": name, "batch": 1, "steps": steps, **r}
 
 

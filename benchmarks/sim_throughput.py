@@ -25,7 +25,6 @@ import importlib.util
 import json
 import os
 import time
-from pathlib import Path
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
@@ -114,10 +113,8 @@ def sumo_rows(steps: int) -> list[dict]:
     """SUMO rows via benchmarks/sumo_ring.py; empty when libsumo is not installed."""
     if importlib.util.find_spec("libsumo") is None:
         return []
-    path = Path(__file__).with_name("sumo_ring.py")
-    spec = importlib.util.spec_from_file_location("sumo_ring", path)
-    sumo_ring = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(sumo_ring)
+    import sumo_ring  # the sibling script (benchmarks/ is on the path); needs libsumo
+
     rows = []
     for name, fn in (("sumo", sumo_ring.sumo_ring_throughput),
                      ("flow way", sumo_ring.flow_way_throughput)):

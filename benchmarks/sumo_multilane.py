@@ -27,7 +27,6 @@ ring net comes from ``benchmarks/sumo_ring.py`` (``build_ring``); libsumo is imp
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import tempfile
 import time
@@ -36,19 +35,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import sumo_ring  # the sibling script benchmarks/sumo_ring.py (benchmarks/ is on the path)
 
 from trafjax.sim import scenarios
 
-
-def _load(name: str):
-    """Import the sibling script ``benchmarks/<name>.py`` (``benchmarks`` is not a package)."""
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-sumo_ring = _load("sumo_ring")
 SLOW_FACTOR = 0.7  # every fourth driver's share of v0, as multilane_ring's v0_factors
 SLOW_EVERY = 4
 
