@@ -139,7 +139,7 @@ def sumo_rows(variants: list[str], seeds: int, dt: float, figures: Path) -> list
     """One row per SUMO variant at step ``dt``: ``seeds`` episodes (SUMO's own IDM is
     deterministic: one), 100 s warm-up, 600 s measured; seed 0's time-space diagram goes to
     ``figures``."""
-    sumo_merge = _sibling("sumo_merge")
+    import sumo_merge  # the sibling script (benchmarks/ is on the path); needs libsumo
     _, params = make("open-merge-v0", controller="human")
     out = []
     for variant in variants:
@@ -159,16 +159,6 @@ def sumo_rows(variants: list[str], seeds: int, dt: float, figures: Path) -> list
                                                  "share_stopped")}
         out.append(row)
     return out
-
-
-def _sibling(name: str):
-    """Import the sibling script ``benchmarks/<name>.py`` (``benchmarks`` is not a package)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def entry_speeds(frames) -> np.ndarray:

@@ -23,26 +23,16 @@ measured. Per episode:
 
 from __future__ import annotations
 
-import importlib.util
 import tempfile
 from pathlib import Path
 
 import numpy as np
+import sumo_flow_nets  # the sibling script benchmarks/sumo_flow_nets.py (benchmarks/ on the path)
 
 RAMP_EDGES = ("inflow_merge", "bottom")
 STOPPED = 0.1  # m/s
 SLOW = 5.0  # m/s, as open_merge_table.SLOW
 
-
-def _load(name: str):
-    """Import the sibling script ``benchmarks/<name>.py`` (``benchmarks`` is not a package)."""
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-sumo_flow_nets = _load("sumo_flow_nets")
 
 
 class _Merges:
