@@ -225,11 +225,13 @@ def apply_boundaries(network: Network, params: SimParams, state: TrafficState,
 
 
 def apply_outflow(road: RoadParams, state: TrafficState) -> TrafficState:
-    """Free the slots of vehicles whose front passed the end of the road."""
+    """Free the slots of vehicles whose front passed the end of the road (inactive, at rest,
+    driven by nobody: an env's external control ends with its vehicle)."""
     exited = state.active & (state.position > road.length)
     return state.replace(
         active=state.active & ~exited,
         speed=jnp.where(exited, 0.0, state.speed),
+        controller=jnp.where(exited, controllers.HUMAN_DRIVEN, state.controller),
         num_exited=state.num_exited + jnp.sum(exited, dtype=jnp.int32),
     )
 
