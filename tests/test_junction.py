@@ -46,16 +46,17 @@ def test_acceptance_by_hand():
         params, s = placed([(RAMP, 590.0, 0.0), (MAIN, x_main, 20.0)])
         seen = junction.yield_view(params.junction, params.road, s, RAMP, MAIN)
         assert float(seen.gap[0]) == pytest.approx(10.0 if held else 1e3), x_main
-        assert float(seen.leader_speed[0]) == 0.0 if held else True
+        if held:
+            assert float(seen.leader_speed[0]) == 0.0
         assert float(seen.gap[1]) == 1e3  # main-road vehicles never see the line
     # a main vehicle inside the conflict area (rear 601 m < 600 + 3.2 + 2) blocks
     params, s = placed([(RAMP, 590.0, 0.0), (MAIN, 606.0, 20.0)])
-    assert not bool(junction.accepted(params.junction, s, RAMP, MAIN, 600.0)[0])
+    assert not bool(junction.accepted(params.junction, s, MAIN, 600.0)[0])
     # forcing (foe_decel 50, no window or margin): the main vehicle at 560 m, 20 m/s, stops
     # in 20^2 / 100 = 4 m < 40 m, so the merger goes; at 597 m (3 m) it does not
     for x_main, ok in [(560.0, True), (597.0, False)]:
         params, s = placed([(RAMP, 590.0, 0.0), (MAIN, x_main, 20.0)], "forced")
-        assert bool(junction.accepted(params.junction, s, RAMP, MAIN, 600.0)[0]) == ok
+        assert bool(junction.accepted(params.junction, s, MAIN, 600.0)[0]) == ok
 
 
 def test_reach_brakes_to_a_stop():

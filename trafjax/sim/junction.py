@@ -89,7 +89,7 @@ def _reach(v, decel, t):
     return v * t - 0.5 * decel * t**2
 
 
-def accepted(jp: JunctionParams, state: TrafficState, ramp: int, main: int, x_j):
+def accepted(jp: JunctionParams, state: TrafficState, main: int, x_j):
     """(N,) bool: whether each vehicle could enter the junction now (the module docstring's
     gap acceptance; meaningful for the ramp vehicles before x_j)."""
     d_lag, v_lag, rear_ahead = _main_around(state, main, x_j)
@@ -107,7 +107,7 @@ def yield_view(jp: JunctionParams, road, state: TrafficState, ramp: int,
     than its own leader."""
     x_j = junction_point(road, ramp)
     before = state.active & (state.lane == ramp) & (state.position < x_j)
-    held = before & ~accepted(jp, state, ramp, main, x_j)
+    held = before & ~accepted(jp, state, main, x_j)
     stop = jnp.where(held, x_j - state.position, jnp.inf)
     nearer = stop < state.gap
     return state.replace(gap=jnp.where(nearer, stop, state.gap),
