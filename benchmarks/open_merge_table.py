@@ -126,13 +126,17 @@ lane-change merge (the env's before Dec 18), and with the noise of the 2018 pape
 per step, not scaled by sqrt(dt)), also after a 500 s warm-up."""
 
 SUMO_VARIANTS = {
-    "sumo": ("SUMO IDM, right of way", "sumo", None),
-    "sumo-sm1": ("SUMO IDM, speed mode 1", "sumo", 1),
-    "flow-way": ("Flow way, speed mode 1 (Flow's merge)", "flow-way", 1),
-    "flow-way-sm9": ("Flow way, speed mode 9", "flow-way", 9),
+    "sumo": ("SUMO IDM, right of way", "sumo", None, {}),
+    "sumo-sm1": ("SUMO IDM, speed mode 1", "sumo", 1, {}),
+    "flow-way": ("Flow way, speed mode 1 (Flow's merge)", "flow-way", 1, {}),
+    "flow-way-sm9": ("Flow way, speed mode 9", "flow-way", 9, {}),
+    "flow-way-euler": ("Flow way, speed mode 1, Euler", "flow-way", 1, {"ballistic": False}),
+    "krauss-sm1": ("SUMO Krauss (merge0's humans), speed mode 1", "sumo", 1, {"krauss": True}),
 }
-"""SUMO rows (``sumo_merge.merge_episode``): name -> (row, way, speed mode). Flow's merge files
-give their humans ``obey_safe_speed`` (speed mode 1: safe speed only, right of way ignored)."""
+"""SUMO rows (``sumo_merge.merge_episode``): name -> (row, way, speed mode, options). Flow's
+merge files give their humans ``obey_safe_speed`` (speed mode 1: safe speed only, right of way
+ignored); Flow runs SUMO's Euler update (ours and the other rows: ballistic); merge0's humans
+are SUMO's Krauss."""
 
 
 def sumo_rows(variants: list[str], seeds: int, dt: float, figures: Path) -> list[dict]:
@@ -143,9 +147,9 @@ def sumo_rows(variants: list[str], seeds: int, dt: float, figures: Path) -> list
     _, params = make("open-merge-v0", controller="human")
     out = []
     for variant in variants:
-        name, way, mode = SUMO_VARIANTS[variant]
+        name, way, mode, options = SUMO_VARIANTS[variant]
         t0 = time.perf_counter()
-        runs = [sumo_merge.merge_episode(way, mode, seed=k, dt=dt, record=k == 0)
+        runs = [sumo_merge.merge_episode(way, mode, seed=k, dt=dt, record=k == 0, **options)
                 for k in range(seeds if way == "flow-way" else 1)]
         frames = {**runs[0].pop("frames"), "av": None}
         frames["alive"] = np.ones(len(frames["time"]), bool)

@@ -90,12 +90,14 @@ def _nodes(coords: dict[str, tuple[float, float]]) -> list[str]:
 
 
 def build_merge(workdir: Path, main_inflow: float = 2000.0, ramp_inflow: float = 100.0,
-                main_speed: float = 10.0, ramp_speed: float = 7.5) -> tuple[Path, Path]:
+                main_speed: float = 10.0, ramp_speed: float = 7.5,
+                vtype: str | None = None) -> tuple[Path, Path]:
     """Flow's merge (edge names as Flow's ``MergeNetwork``): main road ``inflow_highway`` (100
     m) + ``left`` (500 m) + ``center`` (100 m after the junction), ramp ``inflow_merge`` (100 m)
     + ``bottom`` (100 m) at 45 degrees; the main road has the right of way. Flows of
-    ``main_inflow`` / ``ramp_inflow`` veh/h entering at ``main_speed`` / ``ramp_speed`` m/s.
-    Returns the net and routes paths."""
+    ``main_inflow`` / ``ramp_inflow`` veh/h entering at ``main_speed`` / ``ramp_speed`` m/s;
+    the drivers: the ``vType`` line ``vtype`` (id ``VTYPE``; default our IDM's). Returns the
+    net and routes paths."""
     c, s = math.cos(math.pi / 4), math.sin(math.pi / 4)
     _write_xml(workdir / "merge.nod.xml", "nodes", _nodes({
         "inflow_highway": (-100.0, 0.0), "left": (0.0, 0.0), "center": (500.0, 0.0),
@@ -109,7 +111,7 @@ def build_merge(workdir: Path, main_inflow: float = 2000.0, ramp_inflow: float =
         _edge("bottom", "bottom", "center", 100.0, 1)])
     routes = workdir / "merge.rou.xml"
     _write_xml(routes, "routes", [
-        sumo_ring.idm_vtype(VTYPE),
+        vtype or sumo_ring.idm_vtype(VTYPE),
         '    <route id="main" edges="inflow_highway left center"/>',
         '    <route id="ramp" edges="inflow_merge bottom center"/>',
         f'    <flow id="main" type="{VTYPE}" route="main" begin="0" end="1e6"'
@@ -158,6 +160,11 @@ def build_figure_eight(workdir: Path, laps: int, r: float = RADIUS) -> tuple[Pat
 
 GRID_INNER, GRID_ENTRY, GRID_EXIT = 300.0, 300.0, 100.0  # m, as GridGeometry's defaults
 GRID_INFLOW, GRID_SPEED_IN, GRID_SPEED = 300.0, 30.0, 35.0  # veh/h per line, m/s, m/s
+MERGE_KRAUSS_VTYPE = (f'    <vType id="{VTYPE}" carFollowModel="Krauss" accel="2.6" decel="4.5"'
+                      ' sigma="0.5" tau="1.0" minGap="2.5" maxSpeed="30" length="5"'
+                      ' speedFactor="1" speedDev="0"/>')
+"""Flow's merge0 humans (``SimCarFollowingController``: SUMO's Krauss with Flow's
+``SumoCarFollowingParams`` defaults: accel 2.6, decel 4.5, sigma 0.5, tau 1, min gap 2.5)."""
 KRAUSS_VTYPE = (f'    <vType id="{VTYPE}" carFollowModel="Krauss" accel="2.6" decel="7.5"'
                 ' minGap="2.5" maxSpeed="30" length="5" speedFactor="1" speedDev="0"/>')
 """Flow's grid humans (SUMO's Krauss with Flow's min gap and decel, sigma SUMO's 0.5; capped at
@@ -257,20 +264,22 @@ def flow_way_step(dt: float, rng: np.random.Generator, idm: dict = sumo_ring.IDM
 
 
 @contextlib.contextmanager
-def _running(network: str, workdir: Path, total_sim_steps: int, dt: float) -> Iterator[None]:
+def _running(network: str, workdir: Path, total_sim_steps: int, dt: float,
+             ballistic: bool = True, vtype: str | None = None) -> Iterator[None]:
     """Build ``network`` in ``workdir``, start libsumo on it (figure eight: insert the 14
-    vehicles), and close libsumo on exit."""
+    vehicles), and close libsumo on exit. ``ballistic``: SUMO's ballistic update (ours; Flow's
+    default is SUMO's Euler update); ``vtype``: the merge's drivers (``build_merge``)."""
     import libsumo
 
     if network == "merge":
-        net, routes = build_merge(workdir)
+        net, routes = build_merge(workdir, vtype=vtype)
     elif network in GRIDS:
         net, routes = build_grid(workdir, GRIDS[network], GRIDS[network])
     else:
         lap = sum(figure_eight_lengths().values())
         net, routes = build_figure_eight(
             workdir, math.ceil(sumo_ring.MAX_SPEED * total_sim_steps * dt / lap) + 2)
-    sumo_ring._start_sumo(net, routes, dt, "--step-method.ballistic", "true",
+    sumo_ring._start_sumo(net, routes, dt, "--step-method.ballistic", str(ballistic).lower(),
                           "--collision.mingap-factor", "0")
     try:
         if network == "figure_eight":

@@ -112,12 +112,14 @@ class _Recorder:
 
 def merge_episode(way: str, speed_mode: int | None = None, seed: int = 0, dt: float = 0.2,
                   warmup_s: float = 100.0, measure_s: float = 600.0,
-                  follow_s: float = 5.0, record: bool = False) -> dict:
+                  follow_s: float = 5.0, record: bool = False, ballistic: bool = True,
+                  krauss: bool = False) -> dict:
     """One episode of Flow's merge driven the ``way`` ``"sumo"`` (SUMO's IDM, deterministic) or
     ``"flow-way"`` (noise drawn with ``seed``), every vehicle in ``speed_mode`` (None: SUMO's
     default 31, right of way kept; ``flow-way``: ``sumo_flow_nets.FLOW_SPEED_MODE``; 1:
-    Flow's ``obey_safe_speed``, which ignores right of way); returns the metrics of the module
-    docstring."""
+    Flow's ``obey_safe_speed``, which ignores right of way), with SUMO's ballistic update (or
+    Euler's, Flow's default) and our IDM drivers (or, ``krauss``, Flow's merge0 humans,
+    ``sumo_flow_nets.MERGE_KRAUSS_VTYPE``); returns the metrics of the module docstring."""
     import libsumo
 
     rng = np.random.default_rng(seed)
@@ -126,7 +128,8 @@ def merge_episode(way: str, speed_mode: int | None = None, seed: int = 0, dt: fl
     flow_mode = sumo_flow_nets.FLOW_SPEED_MODE if speed_mode is None else speed_mode
     speed_sum, main, slow, exits, collisions = 0.0, 0, 0, 0, 0
     with (tempfile.TemporaryDirectory() as tmp,
-          sumo_flow_nets._running("merge", Path(tmp), warm + steps, dt)):
+          sumo_flow_nets._running("merge", Path(tmp), warm + steps, dt, ballistic,
+                                  sumo_flow_nets.MERGE_KRAUSS_VTYPE if krauss else None)):
         for k in range(warm + steps):
             if way == "flow-way":
                 sumo_flow_nets.flow_way_step(dt, rng, speed_mode=flow_mode)
