@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "ring 66 / 250 / 200)")
     p.add_argument("--lanes", type=int, default=None, help="lanes (multilane ring 3, i210 5)")
     p.add_argument("--scale", type=int, default=1, help="bottleneck scaling factor N")
+    p.add_argument("--merge-model", choices=highways.MERGE_MODELS, default="lane_change",
+                   help="merge: how ramp vehicles join (the merge envs use forced)")
     p.add_argument("--slow-speed", type=float, default=6.0,
                    help="i210: speed limit of the last 100 m, m/s")
     p.add_argument("--steps", type=int, default=3000)
@@ -135,7 +137,8 @@ def build_highway(args, options: dict):
                 "inflow_per_lane": given(args.inflow, 2050.0)}
         return highways.i210(given(args.lanes, 5), **road, **options)
     if args.scenario == "merge":
-        return highways.merge(main_inflow=given(args.inflow, 2000.0), **options)
+        return highways.merge(main_inflow=given(args.inflow, 2000.0),
+                              merge_model=args.merge_model, **options)
     return highways.bottleneck(args.scale, inflow=args.inflow, **options)
 
 
