@@ -29,8 +29,9 @@ Two ways of driving the merge and the figure eight are timed: ``sumo`` (SUMO's o
 ``simulationStep`` per simulation step, its fastest way) and ``flow-way`` (Flow's: every
 vehicle's speed and leader read through libsumo, the IDM acceleration with N(0, 0.2) noise
 computed in Python, the new speed commanded with ``slowDown`` over 1 ms, as Flow's
-``apply_acceleration``; speed mode 9, Flow's for its merge humans: SUMO keeps its safe speed
-and right of way but may brake harder than ``decel``). The
+``apply_acceleration``; speed mode 9: SUMO keeps its safe speed and right of way but may brake
+harder than ``decel``; Flow's merge files ask for speed mode 1, right of way ignored, which
+``sumo_merge.py`` measures as traffic). The
 time counted is the stepping of whole episodes, not SUMO's start or Flow's per-episode restart,
 which flatters SUMO. Rows: env steps/s, simulation steps/s, vehicle steps/s (vehicles present,
 summed over simulation steps, per s) and the mean vehicles present.
@@ -66,7 +67,7 @@ sumo_multilane = _load("sumo_multilane")
 VTYPE = "human"
 RADIUS = 30.0  # figure eight loop radius (m)
 FIGURE_EIGHT_VEHICLES = 14
-FLOW_SPEED_MODE = 9  # Flow's merge humans: SUMO's safe speed and right of way, no decel cap
+FLOW_SPEED_MODE = 9  # SUMO's safe speed and right of way, no decel cap (Flow's merge files: 1)
 FLOW_NOISE = 0.2  # std of the Flow-way IDM's acceleration noise (m/s^2, unscaled, Flow 2018)
 
 
