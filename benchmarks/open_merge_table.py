@@ -174,11 +174,16 @@ def entry_speeds(frames) -> np.ndarray:
     return v[1:][joined]
 
 
-def human_rows(variants: list[str]):
-    """(name, env, params, policy) of the all-human merge variants."""
+def human_rows(variants: list[str], junction: dict | None = None):
+    """(name, env, params, policy) of the all-human merge variants; ``junction`` overrides
+    fields of the junction's traced ``JunctionParams`` (the row name says which)."""
     for variant in variants:
         name, extra = HUMAN_VARIANTS[variant]
         env, params = make("open-merge-v0", controller="human", **extra)
+        if junction:
+            sim = params.sim.replace(junction=params.sim.junction.replace(**junction))
+            env.check_params(params := params.replace(sim=sim))
+            name += ", " + ", ".join(f"{k} {v:g}" for k, v in junction.items())
         zero = jnp.zeros(env.action_shape)
         yield name, env, params, lambda obs, zero=zero: zero
 
@@ -217,6 +222,8 @@ def main(argv=None) -> int:
     p.add_argument("--human", default="dt0.2",
                    help=f"all-human rows, comma-separated, of {', '.join(HUMAN_VARIANTS)} "
                         "(empty: none)")
+    p.add_argument("--junction", default="", metavar="FIELD=VALUE,...",
+                   help="override JunctionParams fields in the human rows (e.g. foe_decel=9)")
     p.add_argument("--sumo", default="",
                    help=f"SUMO rows, comma-separated, of {', '.join(SUMO_VARIANTS)}")
     p.add_argument("--sumo-dt", type=float, default=0.2, help="the SUMO rows' step (s)")
@@ -232,7 +239,8 @@ def main(argv=None) -> int:
     for out in sumo_rows(sumo, args.seeds, args.sumo_dt, args.figures):
         print(json.dumps(out) if args.json else _line(out), flush=True)
     compile_cache.enable(None)
-    rows = list(human_rows([h for h in args.human.split(",") if h]))
+    junction = {k: float(v) for k, v in (kv.split("=") for kv in args.junction.split(",") if kv)}
+    rows = list(human_rows([h for h in args.human.split(",") if h], junction))
     rows += list(run_rows([r for r in args.runs.split(",") if r]))
     for name, env, params, policy in rows:
         t0 = time.perf_counter()
