@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_open_multilane import check_invariants
+from open_road_checks import check_invariants
 
 from trafjax.sim import highways, junction
 from trafjax.sim.step import Simulator, rollout
