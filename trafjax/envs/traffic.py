@@ -150,8 +150,7 @@ class TrafficEnv(HumanTwinByField, Env):
         validate(self)
         if self.controller not in ("policy", "human"):
             raise fail("controller", self.controller, "one of policy, human")
-        _ = self._built  # build the network now: a copy made under a jit trace could not
-
+        _ = self._built  # build now, never lazily inside a jit trace
 
     # -- what a subclass gives -------------------------------------------------------------
     def build(self) -> tuple[Scenario, SimParams]:
