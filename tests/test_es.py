@@ -199,6 +199,37 @@ def test_best_keeps_the_highest_value():
     np.testing.assert_array_equal(best.obs_stats.mean, seen(3.0).mean)
 
 
+def test_hparam_schedule_decays_the_named_hyperparameter():
+    hparams = {"lr": jnp.float32(0.02), "nu": jnp.float32(0.5), "decay": jnp.float32(0.1)}
+    lr, nu = (population.hparam_schedule(hparams, name, 11) for name in ("lr", "nu"))
+    np.testing.assert_allclose([float(lr(i)) for i in (0, 5, 10)], [0.02, 0.011, 0.002],
+                               rtol=1e-5)
+    np.testing.assert_allclose([float(nu(i)) for i in (0, 10, 20)], [0.5, 0.05, 0.05], rtol=1e-5)
+
+
+def test_keep_best_wiring_on_and_off():
+    """On: the run's fixed evaluation keys, then the better of two evaluated candidates is the
+    chosen policy. Off: no keys, no best, and the chosen policy is the state itself."""
+    stats, key = RunningStats.create(2), jax.random.PRNGKey(5)
+    on = population.KeepBest(True, eval_members=3, episodes_per_member=2)
+    fixed, best = on.create(key, jnp.zeros(3), stats)
+    np.testing.assert_array_equal(fixed, population.eval_keys(key, 3, 2))
+    assert fixed.shape[:2] == (3, 2) and float(best.value) == -np.inf
+    best = on.update(best, jnp.float32(2.0), jnp.full(3, 2.0), stats)
+    best = on.update(best, jnp.float32(1.0), jnp.full(3, 1.0), stats)
+    state = es.ESState(jnp.full(3, 7.0), None, stats, key, jnp.zeros((), jnp.int32), {}, fixed,
+                       best)
+    np.testing.assert_array_equal(on.chosen(state).params, jnp.full(3, 2.0))
+    off = population.KeepBest(False, eval_members=3, episodes_per_member=2)
+    assert off.create(key, jnp.zeros(3), stats) == (None, None)
+    assert off.update(None, jnp.float32(2.0), jnp.full(3, 2.0), stats) is None
+    assert off.chosen(state) is state
+    config = ars.ARSConfig(num_iterations=2, num_directions=2, top_b=2, episode_length=10)
+    trainer = ars.make_train(config, ENV, ENV_PARAMS)
+    start = trainer.init(key, trainer.default_hparams)
+    assert start.eval_keys is None and start.best is None
+
+
 @pytest.mark.parametrize("module, config", [
     (ars, ars.ARSConfig(num_iterations=8, num_directions=8, top_b=4, episode_length=100, nu=0.03,
                         lr=0.05, keep_best=True, eval_members=4)),

@@ -16,9 +16,9 @@ centred, top b keeps the largest |r+ - r-| and sigma_R is their rms. M's output 
 [-1, 1] and mapped (clipped) to the action box by ``scale_action`` (for ring-v0, [-1, 1] m/s^2
 itself). The unperturbed policy is evaluated each iteration alongside (``policy_return``, the
 mean over ``eval_members`` copies). ``decay`` lowers nu and the step size linearly to ``decay`` x
-their values over the run (``population.decay_schedule``); ``keep_best`` evaluates the
+their values over the run (``population.hparam_schedule``); ``keep_best`` evaluates the
 unperturbed policy on the same episodes every iteration and makes the best of them
-(``population.Best``) the trained policy, as in ``trafjax.rl.es``.
+(``population.Best``) the trained policy, as in ``trafjax.rl.es`` (``population.KeepBest``).
 
 ``make_train(ARSConfig(...), env, env_params)`` returns a ``Trainer``; float config fields
 (``nu``, ``lr``, ``decay``) are traced hyperparameters.
@@ -37,11 +37,11 @@ from trafjax.rl.normalize import RunningStats
 from trafjax.rl.population import (
     DECAY,
     Best,
+    KeepBest,
     PopulationBudget,
     antithetic_members,
-    decay_schedule,
-    eval_keys,
     evaluate_population,
+    hparam_schedule,
     merge_perturbed_obs,
     pair_centred,
     population_keys,
@@ -81,7 +81,7 @@ class ARSState:
     key: jnp.ndarray
     iteration: jnp.ndarray  # () int32
     hparams: dict
-    eval_keys: jnp.ndarray  # (eval_members, episodes_per_member, 2) the fixed evaluation keys
+    eval_keys: jnp.ndarray | None  # with keep_best: (eval_members, episodes_per_member, 2)
     best: Best | None  # with keep_best: the best evaluated (M, obs_stats)
 
 
@@ -105,29 +105,25 @@ def make_train(config: ARSConfig, env, env_params) -> Trainer:
     low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
     n, steps, copies = config.num_directions, config.steps_per_iteration, config.eval_members
+    keep = KeepBest.of(config)
 
     def apply(m, obs_stats: RunningStats, obs):
         """Action (act_dim,) in env units of the policy matrix m at observation obs."""
         obs = obs_stats.normalize(obs) if config.normalize_obs else obs
         return scale_action(m @ obs, low, high)
 
-    def schedule(hp, name):
-        return decay_schedule(hp[name], hp["decay"], config.num_iterations)
-
     def init(key, hparams):
         m, stats = jnp.zeros((act_dim, obs_dim)), RunningStats.create(obs_dim)
-        return ARSState(m, stats, key, jnp.zeros((), jnp.int32), hparams,
-                        eval_keys(key, copies, config.episodes_per_member),
-                        Best.create(m, stats) if config.keep_best else None)
+        fixed_keys, best = keep.create(key, m, stats)
+        return ARSState(m, stats, key, jnp.zeros((), jnp.int32), hparams, fixed_keys, best)
 
     def iteration(state: ARSState):
         hp = state.hparams
         key, k_noise, k_env = jax.random.split(state.key, 3)
         deltas = jax.random.normal(k_noise, (n,) + state.params.shape)
-        keys = population_keys(k_env, n, config.episodes_per_member, copies,
-                               state.eval_keys if config.keep_best else None)
-        members = antithetic_members(state.params, deltas, schedule(hp, "nu")(state.iteration),
-                                     copies)
+        keys = population_keys(k_env, n, config.episodes_per_member, copies, state.eval_keys)
+        nu = hparam_schedule(hp, "nu", config.num_iterations)(state.iteration)
+        members = antithetic_members(state.params, deltas, nu, copies)
         returns, moments = evaluate_population(env, env_params, apply, members, state.obs_stats,
                                                keys, config.episode_length)
         r_plus, r_minus = returns[:n], returns[n:2 * n]
@@ -135,17 +131,16 @@ def make_train(config: ARSConfig, env, env_params) -> Trainer:
             r_plus, r_minus = pair_centred(r_plus, r_minus)
         step = ars_step(r_plus, r_minus, deltas, config.top_b)
         metrics = population_metrics(state.iteration, steps, returns, jnp.linalg.norm(step), n)
-        best = (state.best.update(metrics["policy_return"], state.params, state.obs_stats)
-                if config.keep_best else None)
+        best = keep.update(state.best, metrics["policy_return"], state.params, state.obs_stats)
         obs_stats = (merge_perturbed_obs(state.obs_stats, moments, n) if config.normalize_obs
                      else state.obs_stats)
-        lr = schedule(hp, "lr")(state.iteration)
+        lr = hparam_schedule(hp, "lr", config.num_iterations)(state.iteration)
         new_state = state.replace(params=state.params + lr * step, obs_stats=obs_stats,
                                   key=key, iteration=state.iteration + 1, best=best)
         return new_state, metrics
 
     def policy(state: ARSState):
-        chosen = state.best if config.keep_best else state
+        chosen = keep.chosen(state)
         return lambda obs: apply(chosen.params, chosen.obs_stats, obs)
 
     return Trainer(init, iteration, policy, config.num_iterations, steps,

@@ -13,9 +13,10 @@ which takes the randomness of the task out of R+ - R-.
 Options for a task whose zero action is a strong local optimum (ring-v0 charges 4 |a| for the
 commanded acceleration): ``zero_init_output`` starts from the zero action exactly (the policy's
 last layer is all zeros, so the box centre is its action everywhere); ``decay`` lowers sigma and
-Adam's step size linearly to ``decay`` x their values over the run (``population.decay_schedule``);
+Adam's step size linearly to ``decay`` x their values over the run (``population.hparam_schedule``);
 ``keep_best`` evaluates the unperturbed policy on the same ``eval_members`` episodes every
-iteration and makes the best of them (``population.Best``) the trained policy.
+iteration and makes the best of them (``population.Best``) the trained policy
+(``population.KeepBest``).
 
 ``make_train(ESConfig(...), env, env_params)`` returns a ``Trainer``; float config fields
 (``sigma``, ``lr``, ``l2_coef``, ``decay``) are traced hyperparameters.
@@ -37,11 +38,11 @@ from trafjax.rl.normalize import RunningStats
 from trafjax.rl.population import (
     DECAY,
     Best,
+    KeepBest,
     PopulationBudget,
     antithetic_members,
-    decay_schedule,
-    eval_keys,
     evaluate_population,
+    hparam_schedule,
     merge_perturbed_obs,
     population_keys,
     population_metrics,
@@ -82,7 +83,7 @@ class ESState:
     key: jnp.ndarray
     iteration: jnp.ndarray  # () int32
     hparams: dict
-    eval_keys: jnp.ndarray  # (eval_members, episodes_per_member, 2) the fixed evaluation keys
+    eval_keys: jnp.ndarray | None  # with keep_best: (eval_members, episodes_per_member, 2)
     best: Best | None  # with keep_best: the best evaluated (params, obs_stats)
 
 
@@ -108,35 +109,31 @@ def make_train(config: ESConfig, env, env_params) -> Trainer:
     net = nets.MLP(config.hidden, act_dim, config.activation, out_scale=out_scale)
     _, unravel = ravel_pytree(net.init(jax.random.PRNGKey(0), jnp.zeros((obs_dim,))))
     n, steps, copies = config.num_directions, config.steps_per_iteration, config.eval_members
+    keep = KeepBest.of(config)
 
     def apply(theta, obs_stats: RunningStats, obs):
         """Action (act_dim,) in env units of the flat parameters theta at observation obs."""
         obs = obs_stats.normalize(obs) if config.normalize_obs else obs
         return scale_action(jnp.tanh(net.apply(unravel(theta), obs)), low, high)
 
-    def schedule(hp, name):
-        return decay_schedule(hp[name], hp["decay"], config.num_iterations)
-
     def optimizer(hp):
         return optax.chain(optax.add_decayed_weights(hp["l2_coef"]),
-                           optax.adam(schedule(hp, "lr")))
+                           optax.adam(hparam_schedule(hp, "lr", config.num_iterations)))
 
     def init(key, hparams):
-        eval_stream = eval_keys(key, copies, config.episodes_per_member)
-        k_net, key = jax.random.split(key)
+        k_net, k_run = jax.random.split(key)
         theta, _ = ravel_pytree(net.init(k_net, jnp.zeros((obs_dim,))))
         stats = RunningStats.create(obs_dim)
-        return ESState(theta, optimizer(hparams).init(theta), stats, key,
-                       jnp.zeros((), jnp.int32), hparams, eval_stream,
-                       Best.create(theta, stats) if config.keep_best else None)
+        fixed_keys, best = keep.create(key, theta, stats)
+        return ESState(theta, optimizer(hparams).init(theta), stats, k_run,
+                       jnp.zeros((), jnp.int32), hparams, fixed_keys, best)
 
     def iteration(state: ESState):
         hp = state.hparams
-        sigma = schedule(hp, "sigma")(state.iteration)
+        sigma = hparam_schedule(hp, "sigma", config.num_iterations)(state.iteration)
         key, k_noise, k_env = jax.random.split(state.key, 3)
         noise = jax.random.normal(k_noise, (n, state.params.shape[0]))
-        keys = population_keys(k_env, n, config.episodes_per_member, copies,
-                               state.eval_keys if config.keep_best else None)
+        keys = population_keys(k_env, n, config.episodes_per_member, copies, state.eval_keys)
         returns, moments = evaluate_population(
             env, env_params, apply, antithetic_members(state.params, noise, sigma, copies),
             state.obs_stats, keys, config.episode_length)
@@ -144,8 +141,7 @@ def make_train(config: ESConfig, env, env_params) -> Trainer:
         grad = antithetic_gradient(ranks[:n], ranks[n:], noise, sigma)
         updates, opt_state = optimizer(hp).update(-grad, state.opt_state, state.params)
         metrics = population_metrics(state.iteration, steps, returns, jnp.linalg.norm(grad), n)
-        best = (state.best.update(metrics["policy_return"], state.params, state.obs_stats)
-                if config.keep_best else None)
+        best = keep.update(state.best, metrics["policy_return"], state.params, state.obs_stats)
         obs_stats = (merge_perturbed_obs(state.obs_stats, moments, n) if config.normalize_obs
                      else state.obs_stats)
         new_state = state.replace(params=optax.apply_updates(state.params, updates),
@@ -154,7 +150,7 @@ def make_train(config: ESConfig, env, env_params) -> Trainer:
         return new_state, metrics
 
     def policy(state: ESState):
-        chosen = state.best if config.keep_best else state
+        chosen = keep.chosen(state)
         return lambda obs: apply(chosen.params, chosen.obs_stats, obs)
 
     return Trainer(init, iteration, policy, config.num_iterations, steps,

@@ -2,11 +2,13 @@
 the env-step budget of an iteration, antithetic members with common-random-number episode keys,
 batched fixed-length episodes, observation statistics from the visited states (``Moments``
 merged into ``RunningStats``), the linear decay of noise and step size over the run
-(``decay_schedule``) and the best unperturbed policy seen on fixed evaluation episodes
-(``Best``, ``eval_keys``)."""
+(``decay_schedule``; of a named hyperparameter, ``hparam_schedule``) and the best unperturbed
+policy seen on fixed evaluation episodes (``Best``, ``eval_keys``; the ``keep_best`` option wired
+into a train state, ``KeepBest``)."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import jax
@@ -44,6 +46,13 @@ def decay_schedule(value, decay, num_iterations: int):
     (``num_iterations - 1``) and held there: an optax schedule of the iteration (or optimiser
     step) count. ``value`` and ``decay`` may be traced."""
     return optax.linear_schedule(value, value * decay, max(num_iterations - 1, 1))
+
+
+def hparam_schedule(hparams: dict, name: str, num_iterations: int):
+    """The ``decay_schedule`` of the traced hyperparameter ``hparams[name]``, decayed to
+    ``hparams["decay"]`` x its value over ``num_iterations`` iterations: an optax schedule of the
+    iteration (or optimiser step) count."""
+    return decay_schedule(hparams[name], hparams["decay"], num_iterations)
 
 
 def population_steps(num_directions: int, episodes_per_member: int, episode_length: int) -> int:
@@ -155,6 +164,40 @@ class Best:
         better = value > self.value
         return jax.tree.map(lambda new, old: jnp.where(better, new, old),
                             Best(params, obs_stats, jnp.asarray(value, jnp.float32)), self)
+
+
+@dataclasses.dataclass(frozen=True)
+class KeepBest:
+    """A population config's ``keep_best`` option (static). On: the train state holds the fixed
+    evaluation keys and a ``Best``, and the trained policy is the best evaluated one; off: both
+    are None (the unperturbed policy is evaluated on fresh episodes) and it is the last."""
+
+    enabled: bool
+    eval_members: int
+    episodes_per_member: int
+
+    @classmethod
+    def of(cls, config: PopulationBudget) -> KeepBest:
+        return cls(config.keep_best, config.eval_members, config.episodes_per_member)
+
+    def create(self, key, params, obs_stats: RunningStats) -> tuple[jnp.ndarray | None,
+                                                                     Best | None]:
+        """(``eval_keys`` (C, E, 2) of the run's ``key``, ``Best.create(params, obs_stats)``), or
+        (None, None) when off."""
+        if not self.enabled:
+            return None, None
+        return (eval_keys(key, self.eval_members, self.episodes_per_member),
+                Best.create(params, obs_stats))
+
+    def update(self, best: Best | None, value, params, obs_stats: RunningStats) -> Best | None:
+        """``best`` after an iteration whose unperturbed (params, obs_stats) returned ``value`` on
+        the evaluation keys (None when off)."""
+        return best.update(value, params, obs_stats) if self.enabled else None
+
+    def chosen(self, state):
+        """What the trained policy acts with (``.params``, ``.obs_stats``): ``state.best`` when
+        on, else ``state`` itself."""
+        return state.best if self.enabled else state
 
 
 def run_episode(env, env_params, act: Callable, key, length: int, shift):
