@@ -42,6 +42,16 @@ def test_dotted_env_params_reach_nested_structs(tiny):
         runner.build(experiments.load(str(tiny), ["env_params.sim.nope=1"]))
 
 
+def test_env_override_picks_a_benchmark_variant(capsys):
+    """``env=merge1-v0``: one experiment file trains every variant of its benchmark; an unknown
+    env is the one-line error of ``trafjax.envs.make``."""
+    exp = experiments.load("ppo_merge0", ["env=merge1-v0"])
+    assert exp.env == "merge1-v0" and exp.config == experiments.load("ppo_merge0").config
+    assert train.main(["--exp", "ppo_merge0", "--set", "env=nope-v0"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown environment 'nope-v0'" in err and len(err.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("override, message", [
     ("learning_rate=1e-3", "unknown key"), ("lr=fast", "expected float"),
     ("num_envs=2.5", "expected int"), ("lr", "key=value"),

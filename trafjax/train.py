@@ -45,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None,
                    help="base random seed, 0 <= S < 2**31 (default 0)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config field, seeds, env_options.* or env_params.*")
+                   help="override a config field, seeds, env (another variant of the benchmark), "
+                   "env_options.* or env_params.*")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/NAME-TIME)")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh in a non-empty --out: removes the run files there "

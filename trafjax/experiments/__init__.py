@@ -11,7 +11,8 @@ An experiment file holds the algorithm, the env (with static ``env_options`` and
     [config]
     total_steps = 20_000_000
 
-``--set key=value`` overrides a config field (``lr=1e-3``), ``seeds``, or an env field
+``--set key=value`` overrides a config field (``lr=1e-3``), ``seeds``, the env (``env=merge1-v0``:
+one experiment file serves the variants of a benchmark) or an env field
 (``env_options.horizon=1000``, ``env_params.reward_accel=2.0``), with type checking.
 """
 
@@ -107,7 +108,7 @@ def from_dict(name: str, raw: dict, overrides: list[str]) -> Experiment:
         raise ExperimentError(f"{name}: unknown {raw['algorithm']} config keys {sorted(unknown)}")
     config = {k: coerce(k, v, field_type(cls, k)) for k, v in config.items()}
     env_options, env_params = dict(raw.get("env_options", {})), dict(raw.get("env_params", {}))
-    seeds = int(raw.get("seeds", 1))
+    seeds, env = int(raw.get("seeds", 1)), raw["env"]
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep:
@@ -115,6 +116,8 @@ def from_dict(name: str, raw: dict, overrides: list[str]) -> Experiment:
         key = key.strip()
         if key == "seeds":
             seeds = parse_value(key, text, int)
+        elif key == "env":
+            env = parse_value(key, text, str)
         elif key.startswith(("env_options.", "env_params.")):
             group, _, field = key.partition(".")
             target = env_options if group == "env_options" else env_params
@@ -124,14 +127,14 @@ def from_dict(name: str, raw: dict, overrides: list[str]) -> Experiment:
         else:
             raise ExperimentError(
                 f"--set {key}: unknown key; {raw['algorithm']} config keys: "
-                f"{', '.join(config_fields)} (or seeds, env_options.*, env_params.*)")
+                f"{', '.join(config_fields)} (or seeds, env, env_options.*, env_params.*)")
     if seeds < 1:
         raise ExperimentError(f"seeds must be >= 1, got {seeds}")
     try:
         cfg = cls(**config)
     except (TypeError, ValueError) as err:
         raise ExperimentError(f"{name}: bad config: {err}") from None
-    return Experiment(name, raw["algorithm"], raw["env"], cfg, env_options, env_params, seeds,
+    return Experiment(name, raw["algorithm"], env, cfg, env_options, env_params, seeds,
                       raw.get("description", ""))
 
 
