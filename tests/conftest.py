@@ -1,6 +1,6 @@
 """Shared pytest setup: make the repository importable without an install (plain ``pytest``),
-choose the number of pytest-xdist workers, and give each test process one persistent compilation
-cache from its first test on."""
+choose the number of pytest-xdist workers, compile with LLVM's cheapest optimisation level, and
+give each test process one persistent compilation cache from its first test on."""
 
 import os
 import sys
@@ -14,6 +14,16 @@ if str(ROOT) not in sys.path:
 
 
 WORKERS = 2  # CI's 2 cores; PYTEST_XDIST_AUTO_NUM_WORKERS overrides, as does -n N
+
+FAST_COMPILE = "--xla_backend_optimization_level=0"
+"""Most of the suite's time is XLA compiling small programs once each: LLVM at -O0 cuts the CPU time
+of the compile-bound files by about a third (docs/results.md, "Test-suite CPU time"). Results can
+differ from an optimised build's in the last bits (no fast-math either way, but floating-point
+contraction differs), so a learning test's bound must not hang on those bits. Set before JAX
+starts its backend, so the workers and the CLI subprocesses the tests start inherit it; an
+``XLA_FLAGS`` that sets the level itself is kept."""
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 
 
 @pytest.hookimpl(optionalhook=True)
