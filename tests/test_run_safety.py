@@ -300,10 +300,12 @@ def test_a_state_that_gained_a_none_field_restores_its_older_checkpoint(tmp_path
 
 
 @pytest.mark.parametrize("lr, kept", [("1e30", "no checkpoint was saved"),
-                                      ("8", "the checkpoint of iteration 5 is intact")])
+                                      ("8", "is intact")])
 def test_diverging_training_stops_and_names_the_iteration(finished, tmp_path, capsys, lr, kept):
     """A real divergence (an absurd but finite learning rate): exit 1, one line naming the
-    iteration, the seed and the metric; nothing after it is written or checkpointed."""
+    iteration, the seed and the metric, and the last checkpoint before it (at lr 8 the
+    divergence comes after the first chunk; at which iteration depends on the last bits of the
+    float arithmetic); nothing after it is written or checkpointed."""
     out = tmp_path / "run"
     status, err = cli(capsys, "--exp", finished[0], "--out", out, "--set", f"lr={lr}")
     assert status == 1
@@ -316,6 +318,8 @@ def test_diverging_training_stops_and_names_the_iteration(finished, tmp_path, ca
     assert max(logged, default=0) == iteration - 1
     steps = saved_steps(out)
     assert all(s < iteration for s in steps) and bool(steps) == (lr == "8")
+    if steps:
+        assert f"the checkpoint of iteration {max(steps)} is intact" in line
     if steps:  # the checkpoint before the divergence is intact and finite
         states = runner.restore_final_states(runner.load_run(out), out)
         assert all(np.isfinite(x).all() for x in jax.tree.leaves(states)
