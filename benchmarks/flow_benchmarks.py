@@ -87,24 +87,30 @@ def cell_experiment(algo: str, env_name: str, iterations: int, seeds: int):
     return experiments.load(name, [f"env={env_name}", budget, f"seeds={seeds}"])
 
 
+def flow_measure(family: str, values, alive, window: int, step_s: float):
+    """Flow's measure of one episode from its per-step ``values`` (T,) (the mean speed of all
+    vehicles, m/s; the grid's ``delay_reward``; the bottleneck's exits) and ``alive`` (T,) bool:
+    the mean over the live steps (speed), their sum (grid), or the exits of the last ``window``
+    steps of ``step_s`` s each in veh/h (bottleneck)."""
+    values = jnp.where(alive, values, 0.0)
+    if family == "grid":
+        return jnp.sum(values)
+    if family == "bottleneck":
+        span = min(window, values.shape[0]) * step_s
+        return jnp.sum(values[-window:]) * 3600.0 / span
+    return jnp.sum(values) / jnp.maximum(jnp.sum(alive), 1)
+
+
 def measure_of_episode(env, params, family: str):
     """(policy, key) -> Flow's measure of one episode (a scalar)."""
-    window = int(round(LAST_S / (params.sim.dt * env.sub_steps))) if family == "bottleneck" else 0
-
-    def record(step):
-        value = step.info["delay_reward" if family == "grid" else
-                          "exits" if family == "bottleneck" else "mean_speed"]
-        return value, step.alive
+    step_s = params.sim.dt * env.sub_steps
+    window = int(round(LAST_S / step_s)) if family == "bottleneck" else 0
+    field = {"grid": "delay_reward", "bottleneck": "exits"}.get(family, "mean_speed")
 
     def measure(policy, key):
-        (values, alive), _ = policy_episode(env, params, policy, key, record)
-        values = jnp.where(alive, values, 0.0)
-        if family == "grid":
-            return jnp.sum(values)
-        if family == "bottleneck":
-            span = min(window, env.horizon) * params.sim.dt * env.sub_steps
-            return jnp.sum(values[-window:]) * 3600.0 / span
-        return jnp.sum(values) / jnp.maximum(jnp.sum(alive), 1)
+        (values, alive), _ = policy_episode(env, params, policy, key,
+                                            lambda step: (step.info[field], step.alive))
+        return flow_measure(family, values, alive, window, step_s)
 
     return measure
 

@@ -1,7 +1,9 @@
-"""benchmarks/flow_benchmarks.py (Table 3.1's runner): each cell's experiment and budget, and the
-table's layout."""
+"""benchmarks/flow_benchmarks.py (Table 3.1's runner): each cell's experiment and budget, Flow's
+measures by hand, and the table's layout."""
 
-from flow_benchmarks import THESIS, benchmark, cell_experiment, markdown
+import numpy as np
+import pytest
+from flow_benchmarks import THESIS, benchmark, cell_experiment, flow_measure, markdown
 
 
 def test_cells_train_their_benchmarks_experiment_at_flows_rollouts_per_iteration():
@@ -11,6 +13,19 @@ def test_cells_train_their_benchmarks_experiment_at_flows_rollouts_per_iteration
     es = cell_experiment("es", "figureeight2-v0", iterations=7, seeds=1)
     assert (es.name, es.env, es.config.num_iterations) == ("es_figureeight0", "figureeight2-v0", 7)
     assert {benchmark(e) for e in THESIS} == {"figureeight", "merge", "grid", "bottleneck"}
+
+
+def test_flow_measures_by_hand():
+    values = np.array([4.0, 6.0, 8.0, 100.0], np.float32)
+    alive = np.array([True, True, True, False])  # the episode ended after 3 steps
+    assert float(flow_measure("merge", values, alive, 0, 0.5)) == pytest.approx(6.0)
+    assert float(flow_measure("grid", values, alive, 0, 1.0)) == pytest.approx(18.0)
+    exits = np.array([1.0, 0.0, 2.0, 1.0], np.float32)  # last 2 steps of 0.5 s: 3 vehicles
+    outflow = flow_measure("bottleneck", exits, np.ones(4, bool), 2, 0.5)
+    assert float(outflow) == pytest.approx(3 * 3600.0 / 1.0)
+    # a window longer than the episode counts every step over the episode's length
+    assert float(flow_measure("bottleneck", exits, np.ones(4, bool), 10, 0.5)) == pytest.approx(
+        4 * 3600.0 / 2.0)
 
 
 def test_table_shows_ours_beside_the_thesis_and_marks_cells_not_run():
