@@ -21,8 +21,8 @@ whose agent is the lights, it is Flow's actuated plan on episodes of their own k
 (``grid_baseline.py``). Cells are mean +- std over the training seeds of each seed's mean over
 the episodes (Table 3.1's +- is over 40 rollouts). A cell already in ``OUT/table.jsonl`` is not
 trained again, so the table can be filled in over several runs; an unfinished run folder
-resumes from its last checkpoint. The figures are the learning curves of each env's algorithms
-(mean and min-max band over seeds).
+resumes from its last checkpoint. The figures are the learning curves of every cell of an env in
+the table so far (mean and min-max band over seeds).
 """
 
 from __future__ import annotations
@@ -226,7 +226,7 @@ def main(argv=None) -> int:
                 print(json.dumps(row), flush=True)
         if args.figures is not None:
             args.figures.mkdir(parents=True, exist_ok=True)
-            curves_figure(rows, env, algos, args.figures / f"{env}.png")
+            curves_figure(rows, env, ALGOS, args.figures / f"{env}.png")  # every cell run
     print(markdown(rows, envs, algos))
     return 0
 
