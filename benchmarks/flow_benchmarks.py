@@ -103,7 +103,8 @@ def flow_measure(family: str, values, alive, window: int, step_s: float):
 
 def measure_of_episode(env, params, family: str):
     """(policy, key) -> Flow's measure of one episode (a scalar)."""
-    step_s = params.sim.dt * env.sub_steps
+    # only the bottleneck's outflow window needs the length of a step (the grids have no sub_steps)
+    step_s = params.sim.dt * env.sub_steps if family == "bottleneck" else 1.0
     window = int(round(LAST_S / step_s)) if family == "bottleneck" else 0
     field = {"grid": "delay_reward", "bottleneck": "exits"}.get(family, "mean_speed")
 
