@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from grid_baseline import PLANS, checkerboard, plan_params, returns_fn
 
-from trafjax import experiments, runner
+from trafjax import evaluate, experiments, runner
 from trafjax.envs.traffic import HasHumanBaseline
 from trafjax.rl.trainer import policy_episode
 from trafjax.runfolder import learning_curve
@@ -101,14 +101,15 @@ def flow_measure(family: str, values, alive, window: int, step_s: float):
     return jnp.sum(values) / jnp.maximum(jnp.sum(alive), 1)
 
 
-def measure_of_episode(env, params, family: str):
-    """(policy, key) -> Flow's measure of one episode (a scalar)."""
-    # only the bottleneck's outflow window needs the length of a step (the grids have no sub_steps)
-    step_s = params.sim.dt * env.sub_steps if family == "bottleneck" else 1.0
-    window = int(round(LAST_S / step_s)) if family == "bottleneck" else 0
+def episode_measure(family: str):
+    """(env, params, policy, key) -> Flow's measure of one episode (a scalar), the ``measure``
+    that ``trafjax.evaluate.compare_with_humans`` takes."""
     field = {"grid": "delay_reward", "bottleneck": "exits"}.get(family, "mean_speed")
 
-    def measure(policy, key):
+    def measure(env, params, policy, key):
+        # only the bottleneck's outflow window needs the length of a step (grids: no sub_steps)
+        step_s = params.sim.dt * env.sub_steps if family == "bottleneck" else 1.0
+        window = int(round(LAST_S / step_s)) if family == "bottleneck" else 0
         (values, alive), _ = policy_episode(env, params, policy, key,
                                             lambda step: (step.info[field], step.alive))
         return flow_measure(family, values, alive, window, step_s)
@@ -120,16 +121,12 @@ def evaluate_cell(run, states, episodes: int, key) -> tuple[np.ndarray, np.ndarr
     """(seeds,) each seed's mean measure over ``episodes`` episodes, and (episodes,) the human
     (or actuated-light) measure of episodes."""
     env, params, family = run.env, run.env_params, benchmark(run.experiment.env)
-    measure = measure_of_episode(env, params, family)
-    keys = jax.random.split(key, episodes)
-    trained = jax.jit(jax.vmap(lambda s: jax.vmap(
-        lambda k: measure(run.trainer.policy(s), k))(keys)))(states)
+    measure = episode_measure(family)
     if isinstance(env, HasHumanBaseline):
-        human_env = env.human_twin()
-        zero = jnp.zeros(env.action_space(params).shape)
-        human = jax.jit(jax.vmap(lambda k: measure_of_episode(human_env, params, family)(
-            lambda o: zero, k)))(keys)
+        trained, human = evaluate.compare_with_humans(run, states, params, episodes, key,
+                                                      measure)
     else:  # the grids: Flow's actuated lights
+        trained = evaluate.policy_measures(run, states, params, episodes, key, measure)
         plan = PLANS["actuated"]
         _, human = returns_fn(env, episodes)(plan_params(params, plan["plan"], plan["yellow"]),
                                              checkerboard(env, False), key)

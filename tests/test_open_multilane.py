@@ -18,6 +18,7 @@ import pytest
 from open_road_checks import check_invariants
 
 from trafjax import simulate
+from trafjax.envs.merge import MergeEnv
 from trafjax.sim import highways, inflow, lanes
 from trafjax.sim.state import AV
 from trafjax.sim.step import rollout
@@ -46,6 +47,16 @@ def test_lane_geometry_of_the_scenarios():
     assert i210.road.inflow_rate.shape == (5,) and float(i210.dt) == pytest.approx(0.4)
     assert [float(i210.human.a), float(i210.human.b), float(i210.noise)] == pytest.approx(
         [1.3, 2.0, 0.3])
+
+
+def test_merge_has_a_slot_for_every_vehicle_of_a_full_jam():
+    # 400 m main road alone, 200 + 50 m beside the ramp (2 lanes), 50 m after: 950 m of lane,
+    # 7 m per stopped vehicle -> ceil(135.7) = 136 slots
+    segments = (lanes.Segment(400.0, 1, 30.0, first_lane=1), lanes.Segment(200.0, 2, 30.0),
+                lanes.Segment(50.0, 2, 30.0), lanes.Segment(50.0, 1, 30.0, first_lane=1))
+    assert highways.jam_capacity(segments) == 136
+    assert highways.merge()[0].num_slots == 136
+    assert MergeEnv().num_slots == highways.merge()[0].num_slots  # the envs hold the same
 
 
 def test_arrivals_are_evenly_spaced():

@@ -223,20 +223,27 @@ def is_ring_task(params) -> bool:
     return {"length_min", "length_max"} <= {f.name for f in dataclasses.fields(params)}
 
 
-def compare_with_humans(run, states, params, episodes: int, key):
-    """(seeds, episodes) mean speeds (m/s) of each training seed's policy and of the same
-    episodes (same keys, same params) with the AVs driving as humans."""
-    env, human = run.env, human_twin(run.env)
-    zero = jnp.zeros(env.action_space(params).shape)
+def policy_measures(run, states, params, episodes: int, key, measure=episode_mean_speed):
+    """(seeds, episodes) ``measure(env, params, policy, key)`` (default: the mean speed of all
+    vehicles, m/s) of each training seed's policy on the episodes of ``key``."""
     keys = jax.random.split(key, episodes)
 
     def per_seed(state):
         policy = run.trainer.policy(state)
-        trained = jax.vmap(lambda k: episode_mean_speed(env, params, policy, k))(keys)
-        baseline = jax.vmap(lambda k: episode_mean_speed(human, params, lambda o: zero, k))(keys)
-        return trained, baseline
+        return jax.vmap(lambda k: measure(run.env, params, policy, k))(keys)
 
     return jax.jit(jax.vmap(per_seed))(states)
+
+
+def compare_with_humans(run, states, params, episodes: int, key, measure=episode_mean_speed):
+    """(seeds, episodes) ``measure`` of each training seed's policy (``policy_measures``) and
+    (episodes,) that of the same episodes (same keys, same params) with the AVs driving as
+    humans."""
+    human = human_twin(run.env)
+    zero = jnp.zeros(run.env.action_space(params).shape)
+    keys = jax.random.split(key, episodes)
+    baseline = jax.jit(jax.vmap(lambda k: measure(human, params, lambda o: zero, k)))(keys)
+    return policy_measures(run, states, params, episodes, key, measure), baseline
 
 
 def evaluate_run_per_seed(run_dir, lengths, episodes: int, key) -> list[dict]:
@@ -257,17 +264,17 @@ def evaluate_run_per_seed(run_dir, lengths, episodes: int, key) -> list[dict]:
         params = run.env_params if length is None else ring_at(run.env_params, length)
         run.env.check_params(params)
         trained, human = compare_with_humans(run, states, params, episodes, key)
-        per.append((length, np.asarray(trained).mean(1), np.asarray(human).mean(1)))
+        per.append((length, np.asarray(trained).mean(1), float(np.mean(human))))
     rows = []
     for s in range(run.num_seeds):
         mean = float(np.mean([t[s] for _, t, _ in per]))
-        human = float(np.mean([h[s] for _, _, h in per]))
+        human = float(np.mean([h for _, _, h in per]))
         row = {"seed": s, "env": run.experiment.env, "experiment": run.experiment.name,
                "episodes": episodes, "mean_speed": mean, "human_mean_speed": human,
                "speed_gain": mean / human - 1.0}
         if lengths is not None:
             row["lengths"] = [{"length": int(length), "mean_speed": float(t[s]),
-                               "human_mean_speed": float(h[s])} for length, t, h in per]
+                               "human_mean_speed": h} for length, t, h in per]
         rows.append(row)
     return rows
 

@@ -90,7 +90,7 @@ class MergeEnv(TrafficEnv):
     noise_form: NoiseForm = "sqrt_dt"  # the human drivers' noise (``sim.step.Simulator``)
     merge_model: str = "forced"  # how ramp vehicles join (``sim.highways.MERGE_MODELS``)
     exit_window: int = checked(10, POSITIVE_INT)
-    num_slots: int = checked(200, POSITIVE_INT)
+    num_slots: int = checked(136, POSITIVE_INT)  # the road's jam capacity (highways.jam_capacity)
     controller: Controller = "policy"
     name: str = "merge0-v0"
 

@@ -25,6 +25,17 @@ from trafjax.sim.scenarios import Scenario, checked, default_human
 from trafjax.sim.step import SimParams, Simulator
 from trafjax.validation import fail
 
+JAM_SPACING = 7.0
+"""Metres of lane a stopped vehicle takes: its 5 m length and IDM's 2 m minimum gap."""
+
+
+def jam_capacity(segments: tuple[Segment, ...], spacing: float = JAM_SPACING) -> int:
+    """Vehicles the road of ``segments`` holds at standstill, ``spacing`` m each (the lane
+    length summed over lanes / spacing, rounded up): enough slots that the road can never
+    refuse a vehicle for want of one."""
+    lane_metres = sum(s.length * s.num_lanes for s in segments)
+    return int(np.ceil(lane_metres / spacing))
+
 
 def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
                    num_slots: int, av_fraction: float = 0.0, lane_change_from=None,
@@ -101,7 +112,7 @@ def merge(*, main_inflow: float = 2000.0, ramp_inflow: float = 100.0,
           main_speed_in: float = 10.0, ramp_speed_in: float = 7.5, av_fraction: float = 0.0,
           pre_merge: float = 600.0, post_merge: float = 100.0, ramp_length: float = 200.0,
           join_length: float = 50.0, speed: float = 30.0, dt: float = 0.2, noise: float = 0.2,
-          num_slots: int = 200, merge_model: str = "lane_change",
+          num_slots: int | None = None, merge_model: str = "lane_change",
           junction: dict | None = None, **options):
     """The open merge of Ch. 7 (Flow's merge): a single-lane main road (lane 1) of
     ``pre_merge`` (100 + 500) + ``post_merge`` (100) m at ``speed`` m/s, and an on-ramp (lane 0)
@@ -115,7 +126,8 @@ def merge(*, main_inflow: float = 2000.0, ramp_inflow: float = 100.0,
     (``sim.junction``: ramp vehicles wait at a stop line there unless accepted, then enter the
     main lane at their own speed) with ``sim.junction.ACCEPTANCE``'s ``yield`` (SUMO's right of
     way) or ``forced`` (Flow's merge, whose drivers ignore right of way); ``junction``
-    overrides fields of ``JunctionParams``.
+    overrides fields of ``JunctionParams``. ``num_slots`` defaults to the road's jam capacity
+    (``jam_capacity``: 136 vehicles on the default 950 m of lane).
     """
     if merge_model not in MERGE_MODELS:
         raise fail("merge_model", merge_model, f"one of {list(MERGE_MODELS)}")
@@ -132,8 +144,8 @@ def merge(*, main_inflow: float = 2000.0, ramp_inflow: float = 100.0,
         junction = {**ACCEPTANCE[merge_model], **(junction or {})}
     scenario, params = open_multilane(
         segments, (ramp_inflow, main_inflow), (ramp_speed_in, main_speed_in),
-        num_slots=num_slots, av_fraction=av_fraction, lane_change_from=(pre_merge, 0.0), dt=dt,
-        noise=noise, **options)
+        num_slots=num_slots or jam_capacity(segments), av_fraction=av_fraction,
+        lane_change_from=(pre_merge, 0.0), dt=dt, noise=noise, **options)
     return checked(scenario, params.replace(junction=JunctionParams(**(junction or {}))))
 
 
