@@ -88,3 +88,30 @@ def test_trajectories_equal_full_evaluation(name, steps):
     for a, b in zip(frames, reference, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert int(jnp.sum(final.active)) > 20 and int(final.num_collisions) == 0
+
+
+def test_merge_change_zone_holds_every_slot_that_could_change():
+    """On the merge only the 50 m join (x in [600, 650) m, both lanes) is open to changes: 100
+    lane-metres at 7 m a vehicle, ceil(100 / 7) + 1 = 16 slots (the simulator's capacity). Over
+    a saturated ramp's episodes, with every slot's decision due every step, ``_eligible`` marks
+    the active slots whose front is in the join and that fit beside it (checked against NumPy),
+    never more than 16."""
+    scenario, params = highways.merge(ramp_inflow=900.0)
+    assert highways.change_zone_capacity(params.road) == 16 == scenario.sim.lane_change_capacity
+    sim, net = scenario.sim, scenario.sim.network
+    every_step = params.replace(lane_change=params.lane_change.replace(
+        decision_period=params.dt, min_interval=0.0))
+
+    def body(s, k):
+        s = sim.step(params, s, k)
+        return s, (s.position, s.lane, s.length, s.active,
+                   lane_change._eligible(net, every_step, s))
+
+    run = jax.jit(jax.vmap(lambda key: jax.lax.scan(body, scenario.init(params),
+                                                    jax.random.split(key, 750))[1]))
+    x, lane, length, active, eligible = map(np.asarray, run(jax.random.split(
+        jax.random.PRNGKey(0), 3)))
+    in_join = (x >= 600.0) & (x < 650.0)
+    fits_beside = np.where(lane == 0, x < 700.0, (x - length >= 400.0) & (x < 650.0))
+    np.testing.assert_array_equal(eligible, active & in_join & fits_beside)
+    assert 0 < eligible.sum(axis=-1).max() <= 16

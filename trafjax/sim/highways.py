@@ -37,6 +37,18 @@ def jam_capacity(segments: tuple[Segment, ...], spacing: float = JAM_SPACING) ->
     return int(np.ceil(lane_metres / spacing))
 
 
+def change_zone_capacity(road, spacing: float = JAM_SPACING) -> int:
+    """An upper bound on the vehicles that stand where a lane change is open on the road of
+    (concrete) ``road``: per lane, the stretches that it shares with each lane beside it, both
+    open to changes there (``lanes.change_open_at``), summed, at ``spacing`` m a vehicle
+    (rounded up, plus one)."""
+    start = np.maximum(np.asarray(road.lane_start), np.asarray(road.lane_change_from))
+    end = np.asarray(road.lane_end)
+    metres = sum(max(0.0, min(end[k], end[j]) - max(start[k], start[j]))
+                 for k in range(len(end)) for j in (k - 1, k + 1) if 0 <= j < len(end))
+    return int(np.ceil(metres / spacing)) + 1
+
+
 def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
                    num_slots: int, av_fraction: float = 0.0, lane_change_from=None,
                    dt: float, noise: float, human_model: str = "idm", human: dict | None = None,
@@ -51,8 +63,8 @@ def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
     ``LaneChangeParams`` defaults; the other ``sim_options`` go to ``Simulator``
     (``merge_courtesy`` defaults to whether some lane ends before the exit;
     ``lane_change_capacity`` to the most decisions due in one step of ``dt``,
-    ``lane_change.decision_capacity``: the same results, less work where dt is below the
-    decision period).
+    ``lane_change.decision_capacity``, or to ``change_zone_capacity`` where fewer vehicles fit
+    where changes are open (an on-ramp): the same results, less work).
     """
     fields = {} if lane_change_from is None else {"lane_change_from": lane_change_from}
     lanes_held = max((s.lanes.stop for s in segments), default=0)
@@ -65,8 +77,8 @@ def open_multilane(segments: tuple[Segment, ...], inflow_rate, inflow_speed, *,
     sim_options.setdefault("av_controller", "external" if av_fraction > 0 else "human")
     sim_options.setdefault("merge_courtesy", bool(np.any(np.asarray(road.lane_end) < road.length)))
     lane_change_params = LaneChangeParams(**(lane_change or {}))
-    sim_options.setdefault("lane_change_capacity", decision_capacity(
-        num_slots, dt, float(lane_change_params.decision_period)))
+    sim_options.setdefault("lane_change_capacity", min(decision_capacity(
+        num_slots, dt, float(lane_change_params.decision_period)), change_zone_capacity(road)))
     sim = Simulator(Network("open", num_slots, num_lanes=num_lanes), human_model=human_model,
                     **sim_options)
     params = SimParams(dt=dt, road=road, human=default_human(human_model, **(human or {})),

@@ -190,21 +190,29 @@ def _gains(accel_fn, network: Network, params, state: TrafficState, d: Deciders,
     return jnp.stack(margins), jnp.stack(safes)
 
 
-def _lane_allows(network: Network, road, lc: LaneChangeParams, d: Deciders, offset: int):
-    """(K,) bool: the lane ``offset`` away exists beside the vehicle; on an open road both lanes
-    are open to changes there (``lanes.change_open_at``) and the target is not in its own
-    mandatory zone (``_end_ratio`` < 1) unless it leads further than the vehicle's own lane
-    (which, once the own lane is in its mandatory zone, is the only way allowed)."""
-    target = d.lane + offset
+def _side_open(network: Network, road, lane, x, length, offset: int):
+    """(K,) bool: the lane ``offset`` away exists beside a vehicle of ``lane`` whose front is at
+    ``x`` (m) and of ``length`` (m); on an open road both lanes are open to changes there
+    (``lanes.change_open_at``)."""
+    target = lane + offset
     exists = (target >= 0) & (target < network.num_lanes)
     if network.topology != "open":
         return exists
+    exists &= lanes.lane_open_at(road, target, x, x - length)
+    return exists & lanes.change_open_at(road, lane, x) & lanes.change_open_at(road, target, x)
+
+
+def _lane_allows(network: Network, road, lc: LaneChangeParams, d: Deciders, offset: int):
+    """(K,) bool: ``_side_open``, and on an open road the target is not in its own mandatory
+    zone (``_end_ratio`` < 1) unless it leads further than the vehicle's own lane (which, once
+    the own lane is in its mandatory zone, is the only way allowed)."""
+    exists = _side_open(network, road, d.lane, d.position, d.length, offset)
+    if network.topology != "open":
+        return exists
     x = d.position
-    exists &= lanes.lane_open_at(road, target, x, x - d.length)
-    exists &= lanes.change_open_at(road, d.lane, x) & lanes.change_open_at(road, target, x)
     return exists & jnp.where(_end_ratio(road, lc, d.lane, x) < 1.0,
                               _leads_further(road, d, offset),
-                              _end_ratio(road, lc, target, x) >= 1.0)
+                              _end_ratio(road, lc, d.lane + offset, x) >= 1.0)
 
 
 def _end_ratio(road, lc: LaneChangeParams, lane, x):
@@ -283,11 +291,17 @@ def change_lanes(accel_fn, network: Network, params, state: TrafficState,
 
 def _eligible(network: Network, params, state: TrafficState):
     """(N,) bool: active, allowed slots whose decision is due (``decision_due``, or every step
-    in a mandatory zone) and whose last change is at least ``min_interval`` old."""
+    in a mandatory zone) and whose last change is at least ``min_interval`` old; on an open
+    road only those with a lane beside them open to a change (``_side_open``), the only ones
+    whose decision could be a change."""
     road, lc, mem = params.road, params.lane_change, state.lane_memory
     due = decision_due(lc, state.time, params.dt, state.num_slots)
-    if network.topology == "open":  # a vehicle that must leave its lane decides every step
+    if network.topology == "open":  # a vehicle that must leave its lane decides every step,
         due |= _end_ratio(road, lc, state.lane, state.position) < 1.0
+        # and one with no lane open to a change beside it never (an on-ramp's closed stretch)
+        x, lane, length = state.position, state.lane, state.length
+        due &= (_side_open(network, road, lane, x, length, -1)
+                | _side_open(network, road, lane, x, length, 1))
     return (state.active & mem.allowed & (state.time - mem.last_change >= lc.min_interval)
             & due)
 
