@@ -136,10 +136,10 @@ def merge(*, main_inflow: float = 2000.0, ramp_inflow: float = 100.0,
     (a 1, b 1.5, T 1, v0 30) with noise 0.2. ``av_fraction`` counts over all inserted vehicles.
     ``merge_model``: ``lane_change`` (the above), or a priority junction at ``pre_merge``
     (``sim.junction``: ramp vehicles wait at a stop line there unless accepted, then enter the
-    main lane at their own speed) with ``sim.junction.ACCEPTANCE``'s ``yield`` (SUMO's right of
-    way) or ``forced`` (Flow's merge, whose drivers ignore right of way); ``junction``
-    overrides fields of ``JunctionParams``. ``num_slots`` defaults to the road's jam capacity
-    (``jam_capacity``: 136 vehicles on the default 950 m of lane).
+    main lane at their own speed; no lane changes) with ``sim.junction.ACCEPTANCE``'s
+    ``yield`` (SUMO's right of way) or ``forced`` (Flow's merge, whose drivers ignore right of
+    way); ``junction`` overrides fields of ``JunctionParams``. ``num_slots`` defaults to the
+    road's jam capacity (``jam_capacity``: 136 vehicles on the default 950 m of lane).
     """
     if merge_model not in MERGE_MODELS:
         raise fail("merge_model", merge_model, f"one of {list(MERGE_MODELS)}")
@@ -152,7 +152,7 @@ def merge(*, main_inflow: float = 2000.0, ramp_inflow: float = 100.0,
                 Segment(join_length, 2, speed),
                 Segment(post_merge - join_length, 1, speed, first_lane=1))
     if merge_model != "lane_change":
-        options = {"junction": (0, 1), "merge_courtesy": False, **options}
+        options = {"junction": (0, 1), "lane_changes": False, **options}
         junction = {**ACCEPTANCE[merge_model], **(junction or {})}
     scenario, params = open_multilane(
         segments, (ramp_inflow, main_inflow), (ramp_speed_in, main_speed_in),

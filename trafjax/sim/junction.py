@@ -23,7 +23,9 @@ MOBIL; they cross a stop line at x_j:
   room in which a driver stops within one step (``integrate``'s hardest braking, -v / dt), so
   the failsafes keep every gap positive. It enters at its own speed, so the main-road vehicle
   behind it now follows it and must brake. A vehicle that does not fit drives on along the
-  ramp to its end and changes by MOBIL (the old merge).
+  ramp towards its end (a stopped leader) and enters once it fits. ``sim.highways.merge``
+  turns MOBIL off with the junction on: Flow's merge has no lane changes (with MOBIL on,
+  episodes of random AV actions come out the same, at 1.9x the cost of a step).
 
 Two acceptance settings are named (``ACCEPTANCE``): ``yield``, SUMO's right of way
 (``JunctionParams`` defaults: at 2000 veh/h on the main road a merger waits for ever, as in
