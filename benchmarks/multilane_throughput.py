@@ -2,7 +2,8 @@
 highway-env in the same run.
 
     python benchmarks/multilane_throughput.py [--json] [--networks i210,bottleneck] \
-        [--batches 1,8,64] [--steps 100] [--sumo-steps 500] [--highway-env-vehicles 200]
+        [--batches 1,8,64] [--steps 100] [--sumo-steps 500] [--highway-env-vehicles 200] \
+        [--devices 2]
 
 Rows (vehicle-steps per second of wall time and of process CPU time; the CPU time is the
 steadier figure on a shared machine, and for XLA it counts every thread):
@@ -13,6 +14,8 @@ steadier figure on a shared machine, and for XLA it counts every thread):
   over ``batch`` roads, ``steps`` steps in one ``lax.scan``. Each road is first filled by one
   warm-up at batch 1 (I-210: 1500 s, until the queue behind the slow section holds about 1000
   vehicles; bottleneck: 300 s), copied over the batch; vehicle-steps count the vehicles present.
+  With ``--devices 2`` each batch is split over two XLA host devices (one CPU thread each,
+  ``trafjax.replicas``), the batch-1 row excepted.
 - ``sumo``: the same road in SUMO through libsumo (``benchmarks/sumo_multilane.py``): its own
   IDM with the same parameters + LC2013, the same inflow per lane, dt and warm-up, stepped by
   ``simulationStep`` only.
@@ -38,6 +41,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from trafjax import replicas
 from trafjax.sim import scenarios
 
 
@@ -65,8 +69,11 @@ def _timed(fn, *args):
     return out, time.perf_counter() - wall, time.process_time() - cpu
 
 
-def trafjax_rows(name: str, scenario, params, warmup_s: float, batches, steps: int) -> list:
-    """Rows of ``scenario`` vmapped over each batch size (the filled road copied over it)."""
+def trafjax_rows(name: str, scenario, params, warmup_s: float, batches, steps: int,
+                 devices: int = 1) -> list:
+    """Rows of ``scenario`` vmapped over each batch size (the filled road copied over it, each
+    road with its own key), split over up to ``devices`` XLA host devices
+    (``replicas.over_replicas``: the largest divisor of the batch that fits)."""
     sim = scenario.sim
     warm = round(warmup_s / float(params.dt))
 
@@ -77,26 +84,31 @@ def trafjax_rows(name: str, scenario, params, warmup_s: float, batches, steps: i
 
         return jax.lax.scan(body, scenario.init(params), jax.random.split(key, warm))[0]
 
+    def road(replica):
+        state, key = replica
+
+        def body(s, k):
+            s = sim.step(params, s, k)
+            return s, jnp.sum(s.active)
+
+        state, present = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return jnp.sum(present), state.num_collisions
+
     filled = fill(jax.random.PRNGKey(0))
     rows = []
     for batch in batches:
-        @jax.jit
-        def run(state, key, batch=batch):
-            def body(s, k):
-                s = jax.vmap(lambda si, ki: sim.step(params, si, ki))(s, jax.random.split(k, batch))
-                return s, jnp.sum(s.active)
-
-            state, present = jax.lax.scan(body, state, jax.random.split(key, steps))
-            return jnp.sum(present), jnp.sum(state.num_collisions)
-
+        run = replicas.over_replicas(road, batch, max_devices=devices)
         state = jax.tree.map(lambda x, b=batch: jnp.broadcast_to(x, (b, *x.shape)), filled)
-        _, compile_s, _ = _timed(run, state, jax.random.PRNGKey(1))
-        (present, collisions), wall, cpu = _timed(run, state, jax.random.PRNGKey(2))
+        _, compile_s, _ = _timed(run, (state, jax.random.split(jax.random.PRNGKey(1), batch)))
+        (present, collisions), wall, cpu = _timed(
+            run, (state, jax.random.split(jax.random.PRNGKey(2), batch)))
+        present = float(jnp.sum(present))
         rows.append({"engine": "trafjax", "network": name, "batch": batch, "steps": steps,
-                     "vehicles": float(present) / (batch * steps), "compile_s": compile_s - wall,
-                     "vehicle_steps_per_s": float(present) / wall,
-                     "cpu_vehicle_steps_per_s": float(present) / cpu,
-                     "collisions": int(collisions)})
+                     "devices": replicas.devices_for(batch, devices),
+                     "vehicles": present / (batch * steps), "compile_s": compile_s - wall,
+                     "vehicle_steps_per_s": present / wall,
+                     "cpu_vehicle_steps_per_s": present / cpu,
+                     "collisions": int(jnp.sum(collisions))})
     return rows
 
 
@@ -172,15 +184,19 @@ def main(argv=None) -> None:
     p.add_argument("--sumo-steps", type=int, default=500, help="timed SUMO steps")
     p.add_argument("--highway-env-vehicles", type=int, default=200, help="0: no such row")
     p.add_argument("--highway-env-steps", type=int, default=100)
+    p.add_argument("--devices", type=int, default=1,
+                   help="XLA host devices to split each batch over (one CPU thread each)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    replicas.set_host_devices(args.devices)
     batches = [int(b) for b in args.batches.split(",")]
     names = args.networks.split(",")
     rows = ring_rows(batches, args.steps) if "ring" in names else []
     roads = _networks() if set(names) - {"ring"} else {}
     for name in (n for n in names if n != "ring"):
         (scenario, params), edges, inflow, speed, idm, warmup_s = roads[name]
-        rows += trafjax_rows(name, scenario, params, warmup_s, batches, args.steps)
+        rows += trafjax_rows(name, scenario, params, warmup_s, batches, args.steps,
+                             args.devices)
         if importlib.util.find_spec("libsumo") is not None:
             rows.append(sumo_row(name, edges, inflow, speed, idm, float(params.dt), warmup_s,
                                  args.sumo_steps))
@@ -190,11 +206,12 @@ def main(argv=None) -> None:
     if args.json:
         print(json.dumps(result))
         return
-    print(f"{'engine':>12} {'network':>22} {'batch':>5} {'vehicles':>8} {'veh-steps/s':>12} "
-          f"{'CPU veh-steps/s':>15}")
+    print(f"{'engine':>12} {'network':>22} {'batch':>5} {'devices':>7} {'vehicles':>8} "
+          f"{'veh-steps/s':>12} {'CPU veh-steps/s':>15}")
     for r in rows:
-        print(f"{r['engine']:>12} {r['network']:>22} {r['batch']:>5} {r['vehicles']:>8.0f} "
-              f"{r['vehicle_steps_per_s']:>12.3g} {r['cpu_vehicle_steps_per_s']:>15.3g}")
+        print(f"{r['engine']:>12} {r['network']:>22} {r['batch']:>5} {r.get('devices', 1):>7} "
+              f"{r['vehicles']:>8.0f} {r['vehicle_steps_per_s']:>12.3g} "
+              f"{r['cpu_vehicle_steps_per_s']:>15.3g}")
     print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
 
 
