@@ -91,10 +91,13 @@ def test_td3_learns_point_mass(matmul):
     env = PointMass()
     params = env.default_params()
     # Two gradient steps per env step: one per step learns too, but less reliably over seeds
-    # in this budget (an early runaway of the unbounded point mass can stall it).
+    # in this budget (an early runaway of the unbounded point mass can stall it). At learning
+    # rates of 1e-3 one seed in four (key 0 among them, at the suite's -O0) peaked by 8k steps
+    # and fell back to about -15; at 5e-4 seeds 0-3 end at -3 to -6.6 in both precisions, at
+    # -O0 and at the default optimisation level.
     config = td3.TD3Config(total_steps=20_000, steps_per_iter=2_000, random_steps=2_000,
-                           gradient_steps=2, buffer_size=20_000, gamma=0.95, actor_lr=1e-3,
-                           critic_lr=1e-3, actor_hidden=(64, 64), critic_hidden=(64, 64),
+                           gradient_steps=2, buffer_size=20_000, gamma=0.95, actor_lr=5e-4,
+                           critic_lr=5e-4, actor_hidden=(64, 64), critic_hidden=(64, 64),
                            matmul=matmul)
     trainer = td3.make_train(config, env, params)
 
