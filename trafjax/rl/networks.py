@@ -172,6 +172,20 @@ def sample_gaussian(key, mean, log_std):
     return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
 
 
+def sampling_policy(policy_net, policy_params, normalize, low, high):
+    """The stochastic policy of a Gaussian policy network, as ``rollout.collect`` steps it:
+    ``act(key, obs) -> (action scaled to [low, high], {"raw": the sampled raw action
+    (..., act_dim), "log_prob": its log density (...)})``; ``normalize(obs)`` is applied first."""
+
+    def act(key, obs):
+        mean, log_std = policy_net.apply(policy_params, normalize(obs))
+        raw = sample_gaussian(key, mean, log_std)
+        return scale_action(raw, low, high), {"raw": raw,
+                                              "log_prob": gaussian_log_prob(mean, log_std, raw)}
+
+    return act
+
+
 def mean_action_policy(policy_net, policy_params, normalize, low, high):
     """The deterministic policy of a Gaussian policy network: obs -> its mean action, scaled to
     [low, high]; ``normalize(obs)`` is applied first."""

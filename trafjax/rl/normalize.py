@@ -1,6 +1,10 @@
-"""Running observation normalisation, carried in the training state (Welford / Chan updates)."""
+"""Running observation normalisation, carried in the training state (Welford / Chan updates),
+and the map from raw observations to network inputs that every learner applies
+(``observation_normalizer``)."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import jax.numpy as jnp
 from flax import struct
@@ -40,3 +44,9 @@ class RunningStats:
 
     def normalize(self, obs, clip: float = 10.0):
         return jnp.clip((obs - self.mean) / jnp.sqrt(self.var + 1e-8), -clip, clip)
+
+
+def observation_normalizer(stats: RunningStats, enabled: bool) -> Callable:
+    """The network input of raw observations (..., obs_dim): ``stats.normalize`` where
+    ``enabled`` (static: a config's ``normalize_obs``), else the identity."""
+    return stats.normalize if enabled else lambda obs: obs
