@@ -25,6 +25,7 @@ import optax
 from flax import struct
 
 from trafjax.rl import networks as nets
+from trafjax.rl.optim import minibatch_epochs
 
 OBS_CLIP = 10.0  # rllab clips observations to [-10, 10] before forming the features
 TIME_SCALE = 100.0  # steps: the time features are powers of t / 100
@@ -155,14 +156,8 @@ def value_baseline(hidden: Sequence[int], activation: str, epochs: int,
         state = state.replace(target_mean=jnp.mean(targets_flat),
                               target_std=jnp.std(targets_flat) + 1e-6)
         standardized = (targets_flat - state.target_mean) / state.target_std
-
-        def epoch(state, k):
-            perm = jax.random.permutation(k, targets_flat.shape[0]).reshape(minibatches, -1)
-            state, _ = jax.lax.scan(minibatch_step(lr), state, (obs_flat[perm],
-                                                                standardized[perm]))
-            return state, None
-
-        state, _ = jax.lax.scan(epoch, state, jax.random.split(key, epochs))
+        state, _ = minibatch_epochs(minibatch_step(lr), state, (obs_flat, standardized), key,
+                                    epochs, minibatches)
         pred = predict_values(state, obs_flat, t.reshape(-1))
         return state, mean_squared_error(pred, targets_flat)
 

@@ -33,9 +33,9 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from trafjax.rl import networks as nets
-from trafjax.rl.actions import box_bounds, scale_action
+from trafjax.rl.actions import box_bounds
 from trafjax.rl.baseline import linear_baseline, value_baseline
-from trafjax.rl.normalize import RunningStats
+from trafjax.rl.normalize import RunningStats, observation_normalizer
 from trafjax.rl.rollout import collect, gae, mean_episode_return, training_env
 from trafjax.rl.trainer import RolloutBudget, Trainer, check_config_type, hyperparameters
 from trafjax.validation import (
@@ -232,6 +232,62 @@ def check_same_shapes(given, expected) -> None:
                          "action sizes, or hidden layers)")
 
 
+def config_baseline(config: TRPOConfig):
+    """The ``trafjax.rl.baseline.Baseline`` that ``config.baseline`` names."""
+    if config.baseline == "linear":
+        return linear_baseline()
+    return value_baseline(config.value_hidden, config.activation, config.value_epochs,
+                          config.value_minibatches)
+
+
+def init_policy(policy_net, key, obs_dim: int, init_log_std):
+    """Fresh parameters of the Gaussian ``policy_net`` for observations (obs_dim,), with every
+    entry of its log std (act_dim,) set to ``init_log_std`` (a traced hyperparameter)."""
+    params = policy_net.init(key, jnp.zeros((obs_dim,)))
+    params["params"]["log_std"] = jnp.full((policy_net.act_dim,), init_log_std)
+    return params
+
+
+def baseline_advantages(baseline, baseline_state, normalize, tr, obs_in, t, hp):
+    """The ``baseline``'s values of the collected transitions ``tr`` (leaves (T, num_envs, ...)),
+    their GAE advantages and the baseline's targets (returns-to-go bootstrapped by the baseline
+    where a segment stops), all (T, num_envs). ``obs_in``: the network inputs of ``tr.obs``;
+    ``t`` (T, num_envs): their in-episode step indices; ``normalize`` maps raw observations to
+    network inputs."""
+    values = baseline.predict(baseline_state, obs_in, t)
+    next_values = baseline.predict(baseline_state, normalize(tr.next_obs), t + 1)
+    adv, targets = gae(tr.reward, values, next_values, tr.terminated.astype(jnp.float32),
+                       (tr.terminated | tr.truncated).astype(jnp.float32), hp["gamma"],
+                       hp["gae_lambda"])
+    return values, adv, targets
+
+
+def learn_from_batch(policy_net, baseline, config: TRPOConfig, state: TRPOState, tr, t, key):
+    """One iteration's learning from the collected transitions ``tr`` (leaves
+    (T, num_envs, ...), extras {"raw"}) at in-episode steps ``t`` (T, num_envs): advantages
+    from the baseline of ``state``, the natural-gradient step of its policy on the whole
+    batch, then the baseline refitted to the batch's targets (``key`` split for it).
+    -> (policy, baseline state, key, metrics but ``env_steps`` and ``mean_return``)."""
+    hp = state.hparams
+    normalize = observation_normalizer(state.obs_stats, config.normalize_obs)
+    obs_in = normalize(tr.obs)
+    values, adv, targets = baseline_advantages(baseline, state.baseline, normalize, tr, obs_in,
+                                               t, hp)
+    raw = tr.extras["raw"]
+    policy, info = natural_gradient_step(
+        policy_net.apply, state.policy, obs_in.reshape(-1, obs_in.shape[-1]),
+        raw.reshape(-1, raw.shape[-1]), standardize(adv).reshape(-1), hp["max_kl"],
+        hp["cg_damping"], config.cg_iters, hp["backtrack_coeff"], config.backtrack_iters,
+        config.fisher_subsample)
+    key, k_baseline = jax.random.split(key)
+    baseline_state, baseline_loss = baseline.update(state.baseline, obs_in, t, targets,
+                                                    k_baseline, hp["value_lr"])
+    metrics = {**info, "baseline_loss": baseline_loss,
+               "explained_variance": explained_variance(values, targets),
+               "entropy": jnp.mean(nets.gaussian_entropy(policy["params"]["log_std"]))}
+    return policy, baseline_state, key, metrics
+
+
 def make_train(config: TRPOConfig, env, env_params, initial_policy=None) -> Trainer:
     """The TRPO ``Trainer`` of ``env`` (a single, unbatched env with a Box action space).
 
@@ -251,79 +307,40 @@ def make_train(config: TRPOConfig, env, env_params, initial_policy=None) -> Trai
     low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
     policy_net = nets.GaussianPolicy(config.policy_hidden, act_dim, config.activation)
-    if config.baseline == "linear":
-        baseline = linear_baseline()
-    else:
-        baseline = value_baseline(config.value_hidden, config.activation, config.value_epochs,
-                                  config.value_minibatches)
-
-    def norm(stats, obs):
-        return stats.normalize(obs) if config.normalize_obs else obs
-
-    def init_policy(key, init_log_std):
-        params = policy_net.init(key, jnp.zeros((obs_dim,)))
-        params["params"]["log_std"] = jnp.full((act_dim,), init_log_std)
-        return params
-
+    baseline = config_baseline(config)
     if initial_policy is not None:
-        check_same_shapes(initial_policy, (init_policy(jax.random.PRNGKey(0), 0.0),
-                                           RunningStats.create(obs_dim)))
+        fresh = init_policy(policy_net, jax.random.PRNGKey(0), obs_dim, 0.0)
+        check_same_shapes(initial_policy, (fresh, RunningStats.create(obs_dim)))
 
     def init(key, hparams):
         k_pi, k_b, k_env, key = jax.random.split(key, 4)
         obs, env_state = venv.reset(k_env, env_params)
-        pi, stats = ((init_policy(k_pi, hparams["init_log_std"]), RunningStats.create(obs_dim))
+        pi, stats = ((init_policy(policy_net, k_pi, obs_dim, hparams["init_log_std"]),
+                      RunningStats.create(obs_dim))
                      if initial_policy is None else jax.tree.map(jnp.asarray, initial_policy))
         return TRPOState(pi, baseline.init(k_b, obs_dim), stats, env_state, obs,
                          jnp.zeros((config.num_envs,), jnp.int32), key,
                          jnp.zeros((), jnp.int32), hparams)
 
-    def advantages(state: TRPOState, tr, obs_in, t):
-        """Baseline values, GAE advantages and the baseline's targets, all (T, num_envs)."""
-        hp = state.hparams
-        values = baseline.predict(state.baseline, obs_in, t)
-        next_values = baseline.predict(state.baseline, norm(state.obs_stats, tr.next_obs), t + 1)
-        adv, targets = gae(tr.reward, values, next_values, tr.terminated.astype(jnp.float32),
-                           (tr.terminated | tr.truncated).astype(jnp.float32), hp["gamma"],
-                           hp["gae_lambda"])
-        return values, adv, targets
-
     def iteration(state: TRPOState):
-        hp = state.hparams
-
-        def act(k, obs):
-            mean, log_std = policy_net.apply(state.policy, norm(state.obs_stats, obs))
-            raw = nets.sample_gaussian(k, mean, log_std)
-            return scale_action(raw, low, high), {"raw": raw}
-
+        normalize = observation_normalizer(state.obs_stats, config.normalize_obs)
+        act = nets.sampling_policy(policy_net, state.policy, normalize, low, high)
         env_state, obs, key, tr = collect(venv, env_params, state.env_state, state.obs,
                                           state.key, act, config.num_steps)
         t, episode_step = episode_steps(state.episode_step, tr.terminated | tr.truncated)
-        obs_in = norm(state.obs_stats, tr.obs)
-        values, adv, targets = advantages(state, tr, obs_in, t)
-        policy, info = natural_gradient_step(
-            policy_net.apply, state.policy, obs_in.reshape(-1, obs_dim),
-            tr.extras["raw"].reshape(-1, act_dim), standardize(adv).reshape(-1), hp["max_kl"],
-            hp["cg_damping"], config.cg_iters, hp["backtrack_coeff"], config.backtrack_iters,
-            config.fisher_subsample)
-        key, k_baseline = jax.random.split(key)
-        baseline_state, baseline_loss = baseline.update(state.baseline, obs_in, t, targets,
-                                                        k_baseline, hp["value_lr"])
+        policy, baseline_state, key, metrics = learn_from_batch(policy_net, baseline, config,
+                                                                state, tr, t, key)
         obs_stats = state.obs_stats.update(tr.obs) if config.normalize_obs else state.obs_stats
         new_state = state.replace(policy=policy, baseline=baseline_state, obs_stats=obs_stats,
                                   env_state=env_state, obs=obs, episode_step=episode_step,
                                   key=key, iteration=state.iteration + 1)
-        metrics = dict(info)
-        metrics["baseline_loss"] = baseline_loss
-        metrics["explained_variance"] = explained_variance(values, targets)
-        metrics["entropy"] = jnp.mean(nets.gaussian_entropy(policy["params"]["log_std"]))
         metrics["env_steps"] = (state.iteration + 1) * config.steps_per_iteration
         metrics["mean_return"] = mean_episode_return(tr)
         return new_state, metrics
 
     def policy(state: TRPOState):
-        return nets.mean_action_policy(policy_net, state.policy,
-                                       lambda obs: norm(state.obs_stats, obs), low, high)
+        normalize = observation_normalizer(state.obs_stats, config.normalize_obs)
+        return nets.mean_action_policy(policy_net, state.policy, normalize, low, high)
 
     return Trainer(init, iteration, policy, config.num_iterations, config.steps_per_iteration,
                    hyperparameters(config))
