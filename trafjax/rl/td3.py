@@ -37,7 +37,7 @@ from flax import struct
 from trafjax.rl import networks as nets
 from trafjax.rl import replay
 from trafjax.rl.actions import box_bounds, scale_action
-from trafjax.rl.normalize import RunningStats
+from trafjax.rl.normalize import RunningStats, observation_normalizer
 from trafjax.rl.rollout import collect, mean_episode_return, training_env
 from trafjax.rl.td3_learner import POLYAK_RATE, TD3, TD3Learner, explore, learn_when
 from trafjax.rl.td3_learner import critic_loss as critic_loss  # TD3's formulas, exported
@@ -140,6 +140,43 @@ def replay_item(obs, action, reward, terminated, next_obs) -> dict:
             "terminated": terminated.astype(jnp.float32), "next_obs": next_obs}
 
 
+def replay_batch(buffer: replay.ReplayBuffer, key, batch_size: int, normalize, reward_scale):
+    """``batch_size`` stored transitions (``replay_item``) as the learner's batch: obs and
+    next_obs (B, obs_dim) mapped to network inputs by ``normalize``, rewards (B,) times
+    ``reward_scale``."""
+    batch = replay.sample(buffer, key, batch_size)
+    return {"obs": normalize(batch["obs"]), "action": batch["action"],
+            "reward": batch["reward"] * reward_scale, "terminated": batch["terminated"],
+            "next_obs": normalize(batch["next_obs"])}
+
+
+def store_transitions(state: TD3State, tr, config: TD3Config) -> TD3State:
+    """``state`` with the collected transitions ``tr`` (leaves (unit_steps, num_envs, ...),
+    extras {"raw"}) added to the buffer and (``normalize_obs``) to the observation statistics,
+    and ``env_steps`` advanced by them."""
+    items = replay_item(tr.obs, tr.extras["raw"], tr.reward, tr.terminated, tr.next_obs)
+    items = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), items)
+    obs_stats = state.obs_stats.update(tr.obs) if config.normalize_obs else state.obs_stats
+    return state.replace(buffer=replay.add_batch(state.buffer, items), obs_stats=obs_stats,
+                         env_steps=state.env_steps + config.unit_steps * config.num_envs)
+
+
+def unit_updates(td3: TD3, config: TD3Config, state: TD3State, fields):
+    """The unit's gradient steps on ``fields`` = (learner, key), batches from ``state``'s buffer:
+    groups of ``policy_delay`` critic updates, each group ending with one actor and target
+    update. -> ((learner, key), info with a leading (groups,) axis)."""
+    normalize = observation_normalizer(state.obs_stats, config.normalize_obs)
+
+    def sample(key):
+        return replay_batch(state.buffer, key, config.batch_size, normalize,
+                            state.hparams["reward_scale"]), ()
+
+    learner, key, info = td3.delayed_updates(
+        *fields, sample, config.unit_gradient_steps // config.policy_delay, config.policy_delay,
+        state.hparams)
+    return (learner, key), info
+
+
 def make_train(config: TD3Config, env, env_params) -> Trainer:
     """TD3 on ``env`` (observations (obs_dim,), a bounded Box of actions (act_dim,)), stepped as
     ``training_env(env, config.num_envs)``; -> a ``Trainer`` over ``TD3State``."""
@@ -149,9 +186,6 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
     low, high = box_bounds(space)
     act_dim, obs_dim = space.shape[0], env.observation_space(env_params).shape[0]
     td3 = TD3.mlp(act_dim, config)
-
-    def norm(stats, obs):
-        return stats.normalize(obs) if config.normalize_obs else obs
 
     def init(key, hparams):
         keys = jax.random.split(key, 4)  # actor, critics, env, the state's key
@@ -164,45 +198,22 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
                         RunningStats.create(obs_dim), env_state, obs, key,
                         jnp.zeros((), jnp.int32), copy_tree(hparams))
 
-    def sample(state: TD3State, key):
-        """A batch of normalised transitions with scaled rewards (no aux)."""
-        batch = replay.sample(state.buffer, key, config.batch_size)
-        return {"obs": norm(state.obs_stats, batch["obs"]), "action": batch["action"],
-                "reward": batch["reward"] * state.hparams["reward_scale"],
-                "terminated": batch["terminated"],
-                "next_obs": norm(state.obs_stats, batch["next_obs"])}, ()
-
-    def learn(state: TD3State, fields):
-        """The unit's gradient steps: groups of ``policy_delay`` critic updates, each group
-        ending with one actor and target update."""
-        learner, key, info = td3.delayed_updates(
-            *fields, lambda k: sample(state, k),
-            config.unit_gradient_steps // config.policy_delay, config.policy_delay,
-            state.hparams)
-        return (learner, key), info
-
     def unit(state: TD3State, _):
         """Collect ``unit_steps`` steps of every env, store them, then the gradient steps."""
-        hp = state.hparams
         uniform = state.env_steps < config.random_steps
+        normalize = observation_normalizer(state.obs_stats, config.normalize_obs)
 
         def act(k, obs):
-            raw = explore(k, td3.act(state.learner, norm(state.obs_stats, obs)), uniform,
-                          hp["exploration_noise"])
+            raw = explore(k, td3.act(state.learner, normalize(obs)), uniform,
+                          state.hparams["exploration_noise"])
             return scale_action(raw, low, high), {"raw": raw}
 
         env_state, obs, key, tr = collect(venv, env_params, state.env_state, state.obs,
                                           state.key, act, config.unit_steps)
-        items = replay_item(tr.obs, tr.extras["raw"], tr.reward, tr.terminated, tr.next_obs)
-        items = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), items)
-        obs_stats = state.obs_stats.update(tr.obs) if config.normalize_obs else state.obs_stats
-        state = state.replace(
-            buffer=replay.add_batch(state.buffer, items), obs_stats=obs_stats,
-            env_state=env_state, obs=obs, key=key,
-            env_steps=state.env_steps + config.unit_steps * config.num_envs)
+        state = store_transitions(state.replace(env_state=env_state, obs=obs, key=key), tr, config)
         started = ((state.env_steps >= config.random_steps)
                    & (state.buffer.size >= config.batch_size))
-        (learner, key), info = learn_when(started, lambda f: learn(state, f),
+        (learner, key), info = learn_when(started, lambda f: unit_updates(td3, config, state, f),
                                           (state.learner, state.key))
         return state.replace(learner=learner, key=key), (tr, info)
 
@@ -215,10 +226,8 @@ def make_train(config: TD3Config, env, env_params) -> Trainer:
         return state, metrics
 
     def policy(state: TD3State):
-        def act(obs):
-            return scale_action(td3.act(state.learner, norm(state.obs_stats, obs)), low, high)
-
-        return act
+        normalize = observation_normalizer(state.obs_stats, config.normalize_obs)
+        return lambda obs: scale_action(td3.act(state.learner, normalize(obs)), low, high)
 
     return Trainer(init, iteration, policy, config.num_iterations, config.steps_per_iteration,
                    hyperparameters(config))
