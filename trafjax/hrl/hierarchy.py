@@ -177,6 +177,88 @@ def check_worker_fits(worker, expected, config: HierarchyConfig, goals: Goals,
                          "worker_obs_size to the observation part both tasks share)")
 
 
+def fresh_worker(worker_td3: TD3, goals: Goals, act_dim: int, key, hp):
+    """A new worker (``TD3Learner`` on inputs of the worker's observation entries and a goal,
+    actions (act_dim,)) and its observation statistics (worker_obs_dim,)."""
+    return (worker_td3.init(jax.random.split(key), goals.worker_obs_dim + goals.dim, act_dim,
+                            hp["actor_lr"], hp["critic_lr"]),
+            RunningStats.create(goals.worker_obs_dim))
+
+
+def init_state(levels: Levels, config: HierarchyConfig, obs_dim: int, frozen_worker, key,
+               hparams) -> HierarchyState:
+    """The state a seed starts from: a fresh manager, the worker (``frozen_worker`` where
+    ``config.frozen_worker`` is set, else fresh), log-lambda (log ``cooperative_gain``, or
+    ``cher.INITIAL_LOG_LAMBDA`` for dynamic lambda) and its Adam, an empty buffer and reset
+    envs; observations (obs_dim,)."""
+    goals, act_dim = levels.goals, levels.act_low.shape[0]
+    k_manager, k_worker, k_env, key = jax.random.split(key, 4)
+    manager = levels.manager.init(jax.random.split(k_manager), obs_dim, goals.dim,
+                                  hparams["actor_lr"], hparams["critic_lr"])
+    worker, worker_stats = (jax.tree.map(jnp.asarray, frozen_worker) if config.frozen_worker
+                            else fresh_worker(levels.worker, goals, act_dim, k_worker, hparams))
+    log_lambda = jnp.log(jnp.asarray(hparams["cooperative_gain"], jnp.float32))
+    if config.dynamic_lambda:
+        log_lambda = jnp.full((), cher.INITIAL_LOG_LAMBDA, jnp.float32)
+    obs, env_state = levels.venv.reset(k_env, levels.env_params)
+    buffer = periods.init_buffer(config.capacity, config.meta_period, obs_dim, act_dim,
+                                 goals.dim)
+    return HierarchyState(manager, worker, log_lambda, adam(hparams["lambda_lr"]).init(
+        log_lambda), buffer, RunningStats.create(obs_dim), worker_stats, env_state, obs, key,
+        jnp.zeros((), jnp.int32), copy_tree(hparams))
+
+
+def store_periods(state: HierarchyState, items, tr, config: HierarchyConfig,
+                  goals: Goals) -> HierarchyState:
+    """``state`` with one unit's collected periods ``items`` (leaves (periods, num_envs, ...))
+    added to the buffer, the unit's observations (``tr``: a ``Transition`` with leaves
+    (periods, k, num_envs, ...)) merged into the statistics (``normalize_obs``; the worker's
+    part too unless it is frozen), and ``env_steps`` advanced."""
+    items = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), items)
+    obs_stats, worker_stats = state.obs_stats, state.worker_stats
+    if config.normalize_obs:
+        obs_stats = obs_stats.update(tr.obs)
+        if not config.frozen_worker:  # the worker's part of the same statistics
+            worker_stats = obs_stats.head(goals.worker_obs_dim)
+    return state.replace(buffer=replay.add_batch(state.buffer, items), obs_stats=obs_stats,
+                         worker_stats=worker_stats,
+                         env_steps=state.env_steps + config.manager_actor_period * config.num_envs)
+
+
+def unit_updates(levels: Levels, sampler: periods.PeriodSampler, config: HierarchyConfig,
+                 state: HierarchyState):
+    """The updates of one unit: the worker's (none for a frozen worker), then the manager's.
+    -> (state, metrics: ``worker_*`` (a trained worker), ``manager_*``, ``worker_value``,
+    ``lambda``)."""
+    hp, metrics, unit_steps = state.hparams, {}, config.manager_actor_period
+    if not config.frozen_worker:
+        worker, key, info = levels.worker.delayed_updates(
+            state.worker, state.key, lambda k: (levels.worker_batch(state, sampler.worker(
+                state.buffer, k, hp["subgoal_testing_rate"])), ()),
+            unit_steps // config.policy_delay, config.policy_delay, hp)
+        state = state.replace(worker=worker, key=key)
+        metrics = {"worker_" + n: jnp.mean(v) for n, v in info.items()}
+
+    def sample(k):
+        worker_policy = lambda o, g: levels.worker_action(state, o, g)  # noqa: E731
+        batch, worker_step = sampler.manager(state.buffer, k, worker_policy,
+                                             hp["subgoal_testing_rate"])
+        return levels.manager_batch(state, batch), worker_step
+
+    state, manager_metrics = manager_update(
+        levels, state, sample, unit_steps // config.manager_critic_period,
+        config.variant == "cher", config.dynamic_lambda)
+    return state, {**metrics, **manager_metrics}
+
+
+def collection_metrics(step: dict) -> dict:
+    """``worker_reward`` and ``goal_error``: the means of ``step``'s ``r_w`` and ``goal_error``
+    (leaves (periods, k, num_envs), ``Levels.collect_period``) over its valid steps."""
+    valid = step["valid"].astype(jnp.float32)
+    return {"worker_reward": jnp.sum(step["r_w"] * valid) / jnp.sum(valid),
+            "goal_error": jnp.sum(step["goal_error"] * valid) / jnp.sum(valid)}
+
+
 def make_train(config: HierarchyConfig, env, env_params, frozen_worker=None) -> Trainer:
     """The hierarchy of ``config.variant`` on the ``GoalEnv`` ``env``, stepped as
     ``training_env(env, config.num_envs)``; -> a ``Trainer`` over ``HierarchyState``.
@@ -192,56 +274,16 @@ def make_train(config: HierarchyConfig, env, env_params, frozen_worker=None) -> 
     sampler = periods.PeriodSampler(goals, config.batch_size, RELABEL[config.variant],
                                     config.hiro_candidates)
     frozen, unit_steps = bool(config.frozen_worker), config.manager_actor_period
-
-    def fresh_worker(key, hp):
-        return (worker_td3.init(jax.random.split(key), goals.worker_obs_dim + goals.dim,
-                                act_dim, hp["actor_lr"], hp["critic_lr"]),
-                RunningStats.create(goals.worker_obs_dim))
-
     if frozen:
         if frozen_worker is None:
             raise ValueError(f"frozen_worker = {config.frozen_worker!r}: pass that run's worker "
                              "as make_train's frozen_worker (runner.load_frozen_worker)")
         check_worker_fits(frozen_worker, jax.eval_shape(
-            fresh_worker, jax.random.PRNGKey(0), hyperparameters(config)), config, goals, act_dim)
+            lambda k, hp: fresh_worker(worker_td3, goals, act_dim, k, hp),
+            jax.random.PRNGKey(0), hyperparameters(config)), config, goals, act_dim)
 
     def init(key, hparams):
-        k_manager, k_worker, k_env, key = jax.random.split(key, 4)
-        manager = manager_td3.init(jax.random.split(k_manager), obs_dim, goals.dim,
-                                   hparams["actor_lr"], hparams["critic_lr"])
-        worker, worker_stats = (jax.tree.map(jnp.asarray, frozen_worker) if frozen
-                                else fresh_worker(k_worker, hparams))
-        log_lambda = jnp.log(jnp.asarray(hparams["cooperative_gain"], jnp.float32))
-        if config.dynamic_lambda:
-            log_lambda = jnp.full((), cher.INITIAL_LOG_LAMBDA, jnp.float32)
-        obs, env_state = levels.venv.reset(k_env, env_params)
-        buffer = periods.init_buffer(config.capacity, config.meta_period, obs_dim, act_dim,
-                                     goals.dim)
-        return HierarchyState(manager, worker, log_lambda, adam(hparams["lambda_lr"]).init(
-            log_lambda), buffer, RunningStats.create(obs_dim), worker_stats, env_state, obs, key,
-            jnp.zeros((), jnp.int32), copy_tree(hparams))
-
-    def learn(state: HierarchyState):
-        """The updates of one unit: the worker's (none for a frozen worker), then the manager's."""
-        hp, metrics = state.hparams, {}
-        if not frozen:
-            worker, key, info = worker_td3.delayed_updates(
-                state.worker, state.key, lambda k: (levels.worker_batch(state, sampler.worker(
-                    state.buffer, k, hp["subgoal_testing_rate"])), ()),
-                unit_steps // config.policy_delay, config.policy_delay, hp)
-            state = state.replace(worker=worker, key=key)
-            metrics = {"worker_" + n: jnp.mean(v) for n, v in info.items()}
-
-        def sample(k):
-            worker_policy = lambda o, g: levels.worker_action(state, o, g)  # noqa: E731
-            batch, worker_step = sampler.manager(state.buffer, k, worker_policy,
-                                                 hp["subgoal_testing_rate"])
-            return levels.manager_batch(state, batch), worker_step
-
-        state, manager_metrics = manager_update(
-            levels, state, sample, unit_steps // config.manager_critic_period,
-            config.variant == "cher", config.dynamic_lambda)
-        return state, {**metrics, **manager_metrics}
+        return init_state(levels, config, obs_dim, frozen_worker, key, hparams)
 
     def unit(state: HierarchyState, _):
         """Collect ``manager_actor_period`` steps of every env, store them, then update."""
@@ -250,27 +292,17 @@ def make_train(config: HierarchyConfig, env, env_params, frozen_worker=None) -> 
             lambda c, _: levels.collect_period(state, c, uniform, uniform & (not frozen)),
             (state.env_state, state.obs, state.key), None,
             length=unit_steps // config.meta_period)
-        items = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), items)
-        obs_stats, worker_stats = state.obs_stats, state.worker_stats
-        if config.normalize_obs:
-            obs_stats = obs_stats.update(tr.obs)
-            if not frozen:  # the worker's part of the same statistics
-                worker_stats = obs_stats.head(goals.worker_obs_dim)
-        state = state.replace(buffer=replay.add_batch(state.buffer, items), obs_stats=obs_stats,
-                              worker_stats=worker_stats, env_state=env_state, obs=obs, key=key,
-                              env_steps=state.env_steps + unit_steps * config.num_envs)
+        state = store_periods(state.replace(env_state=env_state, obs=obs, key=key), items, tr,
+                              config, goals)
 
         def learn_fields(fields):
-            s, info = learn(state.replace(**fields))
+            s, info = unit_updates(levels, sampler, config, state.replace(**fields))
             return {f: getattr(s, f) for f in LEARNED}, info
 
         started = ((state.env_steps >= config.random_steps)
                    & (state.buffer.size >= config.batch_size))
         fields, info = learn_when(started, learn_fields, {f: getattr(state, f) for f in LEARNED})
-        valid = step["valid"].astype(jnp.float32)
-        collected = {"worker_reward": jnp.sum(step["r_w"] * valid) / jnp.sum(valid),
-                     "goal_error": jnp.sum(step["goal_error"] * valid) / jnp.sum(valid)}
-        return state.replace(**fields), (tr, {**info, **collected})
+        return state.replace(**fields), (tr, {**info, **collection_metrics(step)})
 
     def iteration(state: HierarchyState):
         state, (tr, info) = jax.lax.scan(unit, state, None,

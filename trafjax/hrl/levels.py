@@ -31,7 +31,7 @@ from trafjax.hrl.goals import Goals
 from trafjax.hrl.periods import period_items
 from trafjax.rl import replay
 from trafjax.rl.actions import scale_action
-from trafjax.rl.normalize import RunningStats
+from trafjax.rl.normalize import RunningStats, observation_normalizer
 from trafjax.rl.optim import stored_adam
 from trafjax.rl.rollout import Transition
 from trafjax.rl.td3_learner import TD3, TD3Learner, explore
@@ -71,7 +71,7 @@ class Levels:
     normalize: bool = True
 
     def norm(self, stats: RunningStats, obs):
-        return stats.normalize(obs) if self.normalize else obs
+        return observation_normalizer(stats, self.normalize)(obs)
 
     def worker_in(self, state: HierarchyState, obs, goal):
         """The worker network's input for raw ``obs`` and a goal in goal units."""
