@@ -46,7 +46,7 @@ from trafjax.imitation import dataset
 from trafjax.rl import networks as nets
 from trafjax.rl import optim, replay
 from trafjax.rl.actions import box_bounds, scale_action
-from trafjax.rl.normalize import RunningStats
+from trafjax.rl.normalize import RunningStats, observation_normalizer
 from trafjax.rl.trainer import (
     AlgorithmConfig,
     Trainer,
@@ -101,18 +101,14 @@ class ImitationState:
     hparams: dict
 
 
-def make_train(config: ImitationConfig, env, env_params) -> Trainer:
-    """BC or DAgger (``config.variant``) on the ``ExpertEnv`` ``env`` (observations
-    (..., obs_dim), a bounded Box of actions (..., act_dim) with the same leading axes, a fixed
-    ``horizon``); -> a ``Trainer`` over ``ImitationState``."""
-    check_config_type(config, ImitationConfig)
+def check_env_fits(config: ImitationConfig, env, env_params) -> None:
+    """Raise ``ValidationError`` unless ``env`` is an ``ExpertEnv`` with a fixed horizon and the
+    dataset holds the samples of ``expert_rollouts`` and of ``rollouts_per_iter`` episodes."""
     if not isinstance(env, ExpertEnv) or fixed_horizon(env) is None:
         raise ValidationError(f"{type(env).__name__} is not an ExpertEnv with a fixed horizon; "
                               "imitation needs an env whose expert labels its states")
-    obs_shape = env.observation_space(env_params).shape
-    space = env.action_space(env_params)
-    low, high = box_bounds(space)
-    num_agents = dataset.agents(obs_shape, space.shape)
+    num_agents = dataset.agents(env.observation_space(env_params).shape,
+                                env.action_space(env_params).shape)
     per_rollout = dataset.samples_per_rollout(env.horizon, num_agents, config.sample_every)
     for name, episodes in (("expert_rollouts", config.expert_rollouts),
                            ("rollouts_per_iter", config.rollouts_per_iter)):
@@ -120,16 +116,54 @@ def make_train(config: ImitationConfig, env, env_params) -> Trainer:
             raise fail("buffer_size", config.buffer_size,
                        f">= the samples of {name} = {episodes} episodes ({episodes} x "
                        f"{per_rollout} = {episodes * per_rollout})")
-    obs_dim, act_dim = obs_shape[-1], space.shape[-1]
+
+
+def imitation_policy(net, params, normalize, low, high):
+    """The deterministic policy of the network ``net`` at ``params``: obs (..., obs_dim) ->
+    action (..., act_dim) in the box [low, high]; ``normalize(obs)`` is applied first."""
+    return lambda obs: scale_action(net.apply(params, normalize(obs)), low, high)
+
+
+def imitation_loss(net, normalize, params, batch, key):
+    """Masked mean squared error of the network's output (dropout on, from ``key``) against the
+    labels, in squared half-ranges of the action box: ``batch`` of dataset samples, obs
+    (B, obs_dim) raw (``normalize`` maps them), label (B, act_dim) in [-1, 1], weight (B,).
+    -> (loss, ())."""
+    pred = net.apply(params, normalize(batch["obs"]), deterministic=False,
+                     rngs={"dropout": key})
+    err = jnp.mean((pred - batch["label"]) ** 2, axis=-1)
+    w = batch["weight"]
+    return jnp.sum(w * err) / jnp.maximum(jnp.sum(w), 1.0), ()
+
+
+def dataset_updates(net, config: ImitationConfig, state: ImitationState, key):
+    """``updates_per_iter`` Adam steps of ``imitation_loss`` on batches of ``batch_size`` samples
+    drawn uniformly from the dataset; -> (params, opt_state, losses (updates_per_iter,))."""
+    normalize = observation_normalizer(state.obs_stats, config.normalize_obs)
+
+    def step(carry, k):
+        k_batch, k_drop = jax.random.split(k)
+        batch = replay.sample(state.buffer, k_batch, config.batch_size)
+        params, opt_state, loss, _ = optim.gradient_step(
+            lambda p: imitation_loss(net, normalize, p, batch, k_drop), *carry,
+            optim.stored_adam(carry[1]))
+        return (params, opt_state), loss
+
+    (params, opt_state), losses = jax.lax.scan(
+        step, (state.params, state.opt_state), jax.random.split(key, config.updates_per_iter))
+    return params, opt_state, losses
+
+
+def make_train(config: ImitationConfig, env, env_params) -> Trainer:
+    """BC or DAgger (``config.variant``) on the ``ExpertEnv`` ``env`` (observations
+    (..., obs_dim), a bounded Box of actions (..., act_dim) with the same leading axes, a fixed
+    ``horizon``); -> a ``Trainer`` over ``ImitationState``."""
+    check_config_type(config, ImitationConfig)
+    check_env_fits(config, env, env_params)
+    space = env.action_space(env_params)
+    low, high = box_bounds(space)
+    obs_dim, act_dim = env.observation_space(env_params).shape[-1], space.shape[-1]
     net = nets.MLP(config.hidden, act_dim, config.activation, dropout_rate=config.dropout)
-
-    def norm(stats, obs):
-        return stats.normalize(obs) if config.normalize_obs else obs
-
-    def actor(params, stats):
-        """The deterministic policy: obs (..., obs_dim) -> action (..., act_dim) in the box."""
-        return lambda obs: scale_action(net.apply(params, norm(stats, obs)), low, high)
-
     label_every_step = config.variant == "dagger" and config.beta > 0.0  # the expert may act
 
     def aggregate(buffer, stats, key, act, prob, num: int):
@@ -155,34 +189,11 @@ def make_train(config: ImitationConfig, env, env_params) -> Trainer:
         steps = jnp.asarray(config.expert_rollouts * env.horizon, jnp.int32)
         return ImitationState(params, opt_state, buffer, stats, key, steps, copy_tree(hparams))
 
-    def loss_fn(params, stats, batch, key):
-        """Masked mean squared error of the network's output against the scaled labels."""
-        pred = net.apply(params, norm(stats, batch["obs"]), deterministic=False,
-                         rngs={"dropout": key})
-        err = jnp.mean((pred - batch["label"]) ** 2, axis=-1)
-        w = batch["weight"]
-        return jnp.sum(w * err) / jnp.maximum(jnp.sum(w), 1.0), ()
-
-    def updates(state: ImitationState, key):
-        """``updates_per_iter`` Adam steps on batches of the dataset; -> (params, opt_state,
-        losses)."""
-
-        def step(carry, k):
-            k_batch, k_drop = jax.random.split(k)
-            batch = replay.sample(state.buffer, k_batch, config.batch_size)
-            params, opt_state, loss, _ = optim.gradient_step(
-                lambda p: loss_fn(p, state.obs_stats, batch, k_drop), *carry,
-                optim.stored_adam(carry[1]))
-            return (params, opt_state), loss
-
-        (params, opt_state), losses = jax.lax.scan(
-            step, (state.params, state.opt_state), jax.random.split(key, config.updates_per_iter))
-        return params, opt_state, losses
-
     def iteration(state: ImitationState):
         k_updates, k_data, key = jax.random.split(state.key, 3)
-        params, opt_state, losses = updates(state, k_updates)
-        act = actor(params, state.obs_stats)
+        params, opt_state, losses = dataset_updates(net, config, state, k_updates)
+        normalize = observation_normalizer(state.obs_stats, config.normalize_obs)
+        act = imitation_policy(net, params, normalize, low, high)  # the stats it trained on
         buffer, stats, rollouts = aggregate(
             state.buffer, state.obs_stats, k_data, None if config.variant == "bc" else act,
             state.hparams["beta"], config.rollouts_per_iter)
@@ -196,7 +207,8 @@ def make_train(config: ImitationConfig, env, env_params) -> Trainer:
         return state, metrics
 
     def policy(state: ImitationState):
-        return actor(state.params, state.obs_stats)
+        normalize = observation_normalizer(state.obs_stats, config.normalize_obs)
+        return imitation_policy(net, state.params, normalize, low, high)
 
     return Trainer(init, iteration, policy, config.num_iterations,
                    config.rollouts_per_iter * env.horizon, hyperparameters(config))
