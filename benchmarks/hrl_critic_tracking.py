@@ -7,8 +7,8 @@ For each hierarchical run folder (its ``metrics.csv`` and ``config.json``) and e
 training, per seed: the manager critic's mean Q over its replay batches (``manager_q_mean``) and
 the value its targets converge to when the policy is held fixed, r_m / (1 - gamma). r_m is the
 mean manager reward per meta-period of the training episodes, ``mean_return`` / (horizon /
-meta_period), averaged over the last ``--window`` iterations: the environment reward summed
-over a meta-period. The episodes end by truncation, so the targets bootstrap and the fixed
+meta_period) x ``manager_reward_scale``, averaged over the last ``--window`` iterations: the
+environment reward summed over a meta-period, as the manager is paid it. The episodes end by truncation, so the targets bootstrap and the fixed
 point is the infinite-horizon one. The cooperative term of CHER (lambda r_w, about 0.1% of r_m
 on the ring) is left out. Prints a table (the mean over seeds of Q and of the fixed point, and
 their ratio) and plots both.
@@ -32,7 +32,8 @@ from trafjax.envs.traffic import fixed_horizon  # noqa: E402
 
 
 def read_run(run_dir: Path) -> tuple[str, dict[str, np.ndarray], float]:
-    """-> (name, columns as (seeds, iterations) arrays, meta-periods per episode / (1 - gamma))."""
+    """-> (name, columns as (seeds, iterations) arrays, meta-periods per episode / (1 - gamma)
+    / the manager's reward scale)."""
     spec = json.loads((run_dir / "config.json").read_text())["experiment"]
     config = spec["config"]
     env, _ = make(spec["env"], **spec.get("env_options", {}))
@@ -44,7 +45,8 @@ def read_run(run_dir: Path) -> tuple[str, dict[str, np.ndarray], float]:
         return np.array([[float(r[name]) for r in rows if int(r["seed"]) == s] for s in seeds])
 
     cols = {k: column(k) for k in ("env_steps", "manager_q_mean", "mean_return")}
-    return spec["name"], cols, periods * (1.0 - config["gamma"])
+    scale = config.get("manager_reward_scale", 1.0)
+    return spec["name"], cols, periods * (1.0 - config["gamma"]) / scale
 
 
 def trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
