@@ -8,10 +8,10 @@ training, per seed: the manager critic's mean Q over its replay batches (``manag
 the value its targets converge to when the policy is held fixed, r_m / (1 - gamma). r_m is the
 mean manager reward per meta-period of the training episodes, ``mean_return`` / (horizon /
 meta_period) x ``manager_reward_scale``, averaged over the last ``--window`` iterations: the
-environment reward summed over a meta-period, as the manager is paid it. The episodes end by truncation, so the targets bootstrap and the fixed
-point is the infinite-horizon one. The cooperative term of CHER (lambda r_w, about 0.1% of r_m
-on the ring) is left out. Prints a table (the mean over seeds of Q and of the fixed point, and
-their ratio) and plots both.
+environment reward summed over a meta-period, as the manager is paid it. The episodes end by
+truncation, so the targets bootstrap and the fixed point is the infinite-horizon one. The
+cooperative term of CHER (lambda r_w, about 0.1% of r_m on the ring) is left out. Prints a table
+(the mean over seeds of Q and of the fixed point, and their ratio) and plots both.
 """
 
 from __future__ import annotations
