@@ -38,10 +38,12 @@ def jam_capacity(segments: tuple[Segment, ...], spacing: float = JAM_SPACING) ->
 
 
 def change_zone_capacity(road, spacing: float = JAM_SPACING) -> int:
-    """An upper bound on the vehicles that stand where a lane change is open on the road of
-    (concrete) ``road``: per lane, the stretches that it shares with each lane beside it, both
-    open to changes there (``lanes.change_open_at``), summed, at ``spacing`` m a vehicle
-    (rounded up, plus one)."""
+    """How many vehicles stand where a lane change is open on the (concrete) ``road`` at jam
+    density: per lane, the stretches that it shares with each lane beside it, both open to
+    changes there (``lanes.change_open_at``), summed, at ``spacing`` m a vehicle (rounded up,
+    plus one). Not a hard bound (vehicles braking hard can stand closer than ``spacing``): a
+    step with more eligible slots than the capacity evaluates every slot instead
+    (``lane_change.change_lanes``), with the same result."""
     start = np.maximum(np.asarray(road.lane_start), np.asarray(road.lane_change_from))
     end = np.asarray(road.lane_end)
     metres = sum(max(0.0, min(end[k], end[j]) - max(start[k], start[j]))
