@@ -1,10 +1,10 @@
 """How far above all-human a controller can get on ring-hrl-v0's evaluation episodes.
 
     python benchmarks/hrl_ring_ceiling.py [--lengths 220:270:10] [--episodes 3] [--seed 0]
-        [--json]
+        [--warmup-steps N] [--json]
 
 ``python -m trafjax.evaluate --run DIR --json`` scores a trained policy by the mean speed of all
-vehicles over the 1500 control steps (300 s) after ring-hrl-v0's 100 s warm-up, against the same
+vehicles over the 1500 control steps (300 s) after ring-hrl-v0's 300 s warm-up, against the same
 episodes with the AV driving as a human. This script puts the hand-crafted controllers of Ch. 3
 on the same episodes, to say what gain that metric allows:
 
@@ -41,9 +41,10 @@ from trafjax.evaluate import (
 CONTROLLERS = ("human", "pi_saturation", "follower_stopper")
 
 
-def controller_speeds(controller: str, length: int, keys) -> np.ndarray:
-    """(episodes,) mean speeds (m/s) of ring-hrl-v0 at ``length`` m with ``controller``."""
-    env, params = make("ring-hrl-v0", av_controller=controller)
+def controller_speeds(controller: str, length: int, keys, options: dict) -> np.ndarray:
+    """(episodes,) mean speeds (m/s) of ring-hrl-v0 at ``length`` m with ``controller``;
+    ``options``: further env options (e.g. ``warmup_steps``)."""
+    env, params = make("ring-hrl-v0", av_controller=controller, **options)
     params = ring_at(params, length)
     if controller == "follower_stopper":
         u = uniform_flow_speed(env, params, length)
@@ -60,22 +61,27 @@ def main(argv=None) -> int:
     p.add_argument("--lengths", default="220:270:10")
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--warmup-steps", type=int, default=None,
+                   help="all-human steps (0.2 s each) before control; default: the env's 1500")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
-    env, params = make("ring-hrl-v0")
+    options = {} if args.warmup_steps is None else {"warmup_steps": args.warmup_steps}
+    env, params = make("ring-hrl-v0", **options)
     rows = []
     for length in parse_lengths(args.lengths):
         row = {"length": length,
                "v*(L)": float(uniform_flow_speed(env, params, length))}
-        row.update({c: float(controller_speeds(c, length, keys).mean()) for c in CONTROLLERS})
+        row.update({c: float(controller_speeds(c, length, keys, options).mean())
+                    for c in CONTROLLERS})
         rows.append(row)
     names = ("v*(L)", *CONTROLLERS)
     rows.append({"length": "all", **{n: float(np.mean([r[n] for r in rows])) for n in names}})
     if args.json:
         print(json.dumps(rows))
         return 0
-    print(f"ring-hrl-v0, {args.episodes} episodes per length: mean speed of all vehicles over "
+    print(f"ring-hrl-v0, {args.episodes} episodes per length, {env.warmup_steps} warm-up "
+          "steps: mean speed of all vehicles over "
           "the control steps (m/s), gain over all-human")
     print(f"{'L (m)':>6}" + "".join(f"{n:>26}" for n in names))
     for r in rows:

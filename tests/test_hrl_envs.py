@@ -50,7 +50,7 @@ def test_ring_spaces(ring_env):
     assert float(p.sim.av_accel_max) == 0.5 and float(p.sim.av_accel_min) == -0.5
     assert float(p.sim.dt) == pytest.approx(0.2)
     assert float(p.sim.human.a) == pytest.approx(1.3) and float(p.sim.human.b) == 2.0
-    assert RingHRLEnv().warmup_steps == 500 and RingHRLEnv().horizon == 1500
+    assert RingHRLEnv().warmup_steps == 1500 and RingHRLEnv().horizon == 1500
     assert RingHRLEnv().reward_form == "mean_sq"  # the thesis's code (h-baselines)
 
 

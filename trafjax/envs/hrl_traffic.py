@@ -165,8 +165,9 @@ class RingHRLEnv(GoalSpeedSpaces, VariableLengthRing, HumanTwinByField, Env):
 
     22 vehicles (21 IDM humans a 1.3, b 2.0, noise 0.2 with sqrt(dt) scaling, 1 AV) on a ring whose
     length is drawn from the integers in [220, 270] m at each reset; dt 0.2 s. ``reset`` runs
-    ``warmup_steps`` steps with the AV driving as a human (default 500 as in h-baselines; Ch. 4
-    states 1500), then control starts; horizon 1500 control steps.
+    ``warmup_steps`` steps with the AV driving as a human (default 1500 = 300 s, Ch. 4's "to
+    allow for regular and persistent stop-and-go waves to form"; h-baselines' code warms up 500
+    steps from states it already warmed up), then control starts; horizon 1500 control steps.
 
     Observation (25,) = 5 frames (oldest first) of, per AV, [v_ego (m/s), v_lead (m/s),
     gap_lead (m), v_follow (m/s), gap_follow (m)]; the follower of AV slot i is slot i - 1
@@ -180,7 +181,7 @@ class RingHRLEnv(GoalSpeedSpaces, VariableLengthRing, HumanTwinByField, Env):
 
     num_vehicles: int = checked(22, POSITIVE_INT)
     num_av: int = checked(1, POSITIVE_INT)  # <= num_vehicles
-    warmup_steps: int = checked(500, NON_NEGATIVE_INT)  # h-baselines; thesis Ch. 4 says 1500
+    warmup_steps: int = checked(1500, NON_NEGATIVE_INT)  # thesis Ch. 4; a fully formed wave
     horizon: int = checked(1500, POSITIVE_INT)
     dt: float = checked(0.2, Range(0.0, MAX_DT, low_open=True), "s")
     reward_form: RewardForm = "mean_sq"  # the thesis's code; "n_mean_sq": Ch. 4.9's formula
