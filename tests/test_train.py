@@ -126,6 +126,23 @@ def test_cli_hierarchy_run_folder_on_an_open_road(hierarchy_run):
         experiments.load("cher_ring", ["variant=feudal"])
 
 
+def test_run_folder_rebuilds_the_env_as_trained_when_a_default_changes(hierarchy_run, tmp_path):
+    """``config.json`` records the env's static options; a default changed since (as
+    ring-hrl-v0's warm-up went from 500 to 1500 steps) does not change the rebuilt env."""
+    _, out, _ = hierarchy_run
+    saved = json.loads((out / "config.json").read_text())
+    recorded = saved["env_static_options"]
+    assert recorded["num_slots"] == 40 and recorded["horizon"] == 60 and recorded["dt"] == 0.4
+    exp, _ = runner.read_config(out)
+    given = {"warmup_steps": 20, "horizon": 60, "num_slots": 40}  # the file's env_options
+    assert exp.env_options == given  # no default changed since: nothing pinned
+    saved["env_static_options"]["num_controlled"] = 3  # as if trained under another default
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    exp, _ = runner.read_config(tmp_path)
+    assert exp.env_options == {**given, "num_controlled": 3}
+    assert runner.build(exp, prepare=False).env.num_controlled == 3
+
+
 def test_checkpoint_round_trip(tmp_path):
     tree = {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.PRNGKey(3),
             "step": jnp.int32(7), "empty": jnp.zeros((3, 0))}  # MJX states hold (n, 0) arrays

@@ -35,6 +35,7 @@ from tqdm import tqdm
 from trafjax.checkpoint import Checkpointer, CheckpointError, damage, open_checkpoints, saved_steps
 from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
+from trafjax.envs.registry import pinned_options, static_options
 from trafjax.envs.traffic import fixed_horizon
 from trafjax.experiments import Experiment, algorithm_module, from_dict
 from trafjax.fileio import write_text_atomic
@@ -185,7 +186,9 @@ def load_final_policy(run_dir: str | Path, seed: int):
 
 def read_config(run_dir: str | Path) -> tuple[Experiment, int]:
     """The experiment and seed recorded in a run folder's ``config.json``; ``RunFolderError``
-    if there is none or it is damaged (invalid JSON, missing keys, wrong types)."""
+    if there is none or it is damaged (invalid JSON, missing keys, wrong types). The env's
+    recorded static options that are no longer its defaults join ``env_options``, so the env is
+    rebuilt as it was trained."""
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise RunFolderError(f"{run_dir} is not a run folder (no config.json)")
@@ -194,6 +197,9 @@ def read_config(run_dir: str | Path) -> tuple[Experiment, int]:
         exp, seed = saved["experiment"], saved["seed"]
         raw = {key: exp[key] for key in ("algorithm", "env", "config", "env_options",
                                          "env_params", "seeds", "description")}
+        if "env_static_options" in saved:  # the env as trained, whatever today's defaults
+            raw["env_options"] = pinned_options(exp["env"], raw["env_options"],
+                                                saved["env_static_options"])
         check_seed(seed)
         return from_dict(exp["name"], raw, []), seed
     except OSError as err:
@@ -262,7 +268,8 @@ def start_fresh(run: Run, run_dir: Path, overwrite: bool, states=None):
     write_text_atomic(run_dir / "config.json", json.dumps(
         {"experiment": run.experiment.to_json(), "seed": run.seed,
          "num_iterations": run.trainer.num_iterations,
-         "steps_per_iteration": run.trainer.steps_per_iteration}, indent=2))
+         "steps_per_iteration": run.trainer.steps_per_iteration,
+         "env_static_options": static_options(run.env)}, indent=2))
     return states
 
 

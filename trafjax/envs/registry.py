@@ -89,5 +89,28 @@ def make(name: str, **options):
     return env, params
 
 
+JSON_SCALARS = (bool, int, float, str)
+
+
+def static_options(env: Env) -> dict:
+    """The static options of ``env`` (``make``'s keywords, ``name`` aside) whose values are JSON
+    scalars: what a run folder records, so that a default changed later does not change how an
+    old run is rebuilt."""
+    if not dataclasses.is_dataclass(env):
+        return {}
+    return {f.name: getattr(env, f.name) for f in dataclasses.fields(env)
+            if f.init and f.name != "name" and isinstance(getattr(env, f.name), JSON_SCALARS)}
+
+
+def pinned_options(name: str, options: dict, recorded: dict) -> dict:
+    """``options`` plus each ``recorded`` static option (``static_options`` of the env a run was
+    trained on) whose value ``make(name, **options)`` no longer has by default: the options that
+    rebuild the env as it was. Options the env no longer has are left out."""
+    today = static_options(REGISTRY[name](**options))
+    changed = {k: v for k, v in recorded.items()
+               if k in today and k not in options and today[k] != v}
+    return {**options, **changed}
+
+
 def registered() -> list[str]:
     return sorted(REGISTRY)
