@@ -35,7 +35,7 @@ from tqdm import tqdm
 from trafjax.checkpoint import Checkpointer, CheckpointError, damage, open_checkpoints, saved_steps
 from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
-from trafjax.envs.registry import pinned_options, static_options
+from trafjax.envs.registry import pinned_options, static_options, with_overrides
 from trafjax.envs.traffic import fixed_horizon
 from trafjax.experiments import Experiment, algorithm_module, from_dict
 from trafjax.fileio import write_text_atomic
@@ -109,25 +109,6 @@ def check_seed(seed) -> None:
             0 <= seed < SEED_LIMIT):
         raise ValidationError(f"seed {seed}: must be an integer in [0, {SEED_LIMIT - 1}] "
                               "(a PRNG key holds 32 bits)")
-
-
-def with_overrides(params, overrides: dict):
-    """``params`` with every ``{"field": value}`` of ``overrides`` set; a dotted key
-    (``"obs.follower_stopper.c"``) reaches a field of a nested params struct."""
-    for key, value in overrides.items():
-        params = replace_path(params, key.split("."), value)
-    return params
-
-
-def replace_path(struct_value, path: list[str], value):
-    """``struct_value`` with the field at ``path`` (names of nested dataclass fields) set."""
-    head, rest = path[0], path[1:]
-    names = ({f.name for f in dataclasses.fields(struct_value)}
-             if dataclasses.is_dataclass(struct_value) else set())
-    if head not in names:
-        raise ValueError(f"{type(struct_value).__name__} has no field {head!r}")
-    inner = replace_path(getattr(struct_value, head), rest, value) if rest else value
-    return struct_value.replace(**{head: inner})
 
 
 def build(experiment: Experiment, seed: int = 0, prepare: bool = True) -> Run:

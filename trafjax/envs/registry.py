@@ -1,4 +1,5 @@
-"""``make(name, **options) -> (env, params)`` and the list of registered environments."""
+"""``make(name, **options) -> (env, params)``, the list of registered environments, and the options
+and params overrides a run folder records."""
 
 from __future__ import annotations
 
@@ -110,6 +111,25 @@ def pinned_options(name: str, options: dict, recorded: dict) -> dict:
     changed = {k: v for k, v in recorded.items()
                if k in today and k not in options and today[k] != v}
     return {**options, **changed}
+
+
+def with_overrides(params, overrides: dict):
+    """``params`` with every ``{"field": value}`` of ``overrides`` set; a dotted key
+    (``"obs.follower_stopper.c"``) reaches a field of a nested params struct."""
+    for key, value in overrides.items():
+        params = replace_path(params, key.split("."), value)
+    return params
+
+
+def replace_path(struct_value, path: list[str], value):
+    """``struct_value`` with the field at ``path`` (names of nested dataclass fields) set."""
+    head, rest = path[0], path[1:]
+    names = ({f.name for f in dataclasses.fields(struct_value)}
+             if dataclasses.is_dataclass(struct_value) else set())
+    if head not in names:
+        raise ValueError(f"{type(struct_value).__name__} has no field {head!r}")
+    inner = replace_path(getattr(struct_value, head), rest, value) if rest else value
+    return struct_value.replace(**{head: inner})
 
 
 def registered() -> list[str]:
