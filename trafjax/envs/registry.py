@@ -106,7 +106,10 @@ def static_options(env: Env) -> dict:
 def pinned_options(name: str, options: dict, recorded: dict) -> dict:
     """``options`` plus each ``recorded`` static option (``static_options`` of the env a run was
     trained on) whose value ``make(name, **options)`` no longer has by default: the options that
-    rebuild the env as it was. Options the env no longer has are left out."""
+    rebuild the env as it was. Options the env no longer has are left out, and an env not in
+    the registry (one a caller built itself) keeps ``options``."""
+    if name not in REGISTRY:
+        return options
     today = static_options(REGISTRY[name](**options))
     changed = {k: v for k, v in recorded.items()
                if k in today and k not in options and today[k] != v}
