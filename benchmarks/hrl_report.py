@@ -122,6 +122,17 @@ def runs_of(runs: Path, task: str) -> list[tuple[str, str, Path]]:
     return [row for row in found if (row[2] / "summary.json").is_file()]
 
 
+def shared_env_options(found) -> dict:
+    """The env options the runs in ``found`` were trained with (``runner.read_config``: the
+    recorded ones, with any default changed since pinned), which the all-human baseline
+    uses too; runs trained on differently configured envs are a ``ValueError``."""
+    options = {str(run_dir): runner.read_config(run_dir)[0].env_options
+               for _, _, run_dir in found}
+    if len({repr(sorted(o.items())) for o in options.values()}) > 1:
+        raise ValueError(f"the runs were trained on differently configured envs: {options}")
+    return next(iter(options.values()))
+
+
 def report_task(task: str, found, keys, figures: Path, curve_ax, track_axes) -> None:
     """Print ``task``'s table (all-human first, then every run in ``found``), draw its learning
     curves on ``curve_ax``, CHER's and HRL's goal tracking on ``track_axes`` (ring only) and
@@ -131,7 +142,8 @@ def report_task(task: str, found, keys, figures: Path, curve_ax, track_axes) -> 
     print("| method | seeds | env steps | train wall (s) | eval return | mean speed (m/s) "
           "| throughput (veh/h) | collisions | goal error (m/s) | final lambda |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    base_env, base_params = make(env_name, av_controller="human")
+    base_env, base_params = make(env_name, **{**shared_env_options(found),
+                                              "av_controller": "human"})
     base = summarise(evaluate_policies(base_env, base_params,
                                        [zero_policy(base_env, base_params)], keys))
     print(f"| all human | - | - | - | {base['return']:.4g} | {base['mean_speed']:.2f} | "
