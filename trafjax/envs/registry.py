@@ -1,5 +1,5 @@
-"""``make(name, **options) -> (env, params)``, the list of registered environments, and the options
-and params overrides a run folder records."""
+"""``make(name, **options) -> (env, params)``, the list of registered environments, the static
+options a run folder records (``static_options``, ``pinned_options``) and params overrides."""
 
 from __future__ import annotations
 
