@@ -11,7 +11,7 @@ deterministic policy drives ``--episodes`` evaluation episodes; the tables give 
 mean speed of all vehicles (m/s), the throughput (veh/h past x = 0 on the ring, past the end of the
 control range x = 2300 m on the highway), collisions, and for the hierarchies the goal-tracking
 error (mean |assigned goal - achieved AV speed| over the controlled AVs, m/s). The all-human
-baseline (``av_controller="human"``) is evaluated the same way.
+baseline (the runs' env's ``human_twin``, on their params) is evaluated the same way.
 
 Figures (in ``--figures``): ``hrl_learning_curves.png`` (training-episode returns, mean and
 min-max over seeds, one panel per task), ``hrl_goal_tracking.png`` (assigned goal and achieved
@@ -33,7 +33,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from trafjax import runfolder, runner  # noqa: E402
-from trafjax.envs import make  # noqa: E402
 from trafjax.hrl import goals  # noqa: E402
 from trafjax.rl.trainer import EpisodeStep, PolicyWithMemory, policy_episode  # noqa: E402
 from trafjax.sim import metrics, plot  # noqa: E402
@@ -122,15 +121,14 @@ def runs_of(runs: Path, task: str) -> list[tuple[str, str, Path]]:
     return [row for row in found if (row[2] / "summary.json").is_file()]
 
 
-def shared_env_options(found) -> dict:
-    """The env options the runs in ``found`` were trained with (``runner.read_config``: the
-    recorded ones, with any default changed since pinned), which the all-human baseline
-    uses too; runs trained on differently configured envs are a ``ValueError``."""
-    options = {str(run_dir): runner.read_config(run_dir)[0].env_options
-               for _, _, run_dir in found}
-    if len({repr(sorted(o.items())) for o in options.values()}) > 1:
-        raise ValueError(f"the runs were trained on differently configured envs: {options}")
-    return next(iter(options.values()))
+def human_baseline(runs) -> tuple:
+    """(env, params) of the all-human baseline of ``runs`` (``runner.Run``s of one task): the
+    first run's ``human_twin`` with its params, so the baseline drives the env the runs were
+    trained on; runs trained on differently configured envs are a ``ValueError``."""
+    twins = {run.env.human_twin() for run in runs}
+    if len(twins) > 1:
+        raise ValueError(f"the runs were trained on differently configured envs: {twins}")
+    return twins.pop(), runs[0].env_params
 
 
 def report_task(task: str, found, keys, figures: Path, curve_ax, track_axes) -> None:
@@ -142,15 +140,14 @@ def report_task(task: str, found, keys, figures: Path, curve_ax, track_axes) -> 
     print("| method | seeds | env steps | train wall (s) | eval return | mean speed (m/s) "
           "| throughput (veh/h) | collisions | goal error (m/s) | final lambda |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    base_env, base_params = make(env_name, **{**shared_env_options(found),
-                                              "av_controller": "human"})
+    runs = [runner.load_run(run_dir) for _, _, run_dir in found]
+    base_env, base_params = human_baseline(runs)
     base = summarise(evaluate_policies(base_env, base_params,
                                        [zero_policy(base_env, base_params)], keys))
     print(f"| all human | - | - | - | {base['return']:.4g} | {base['mean_speed']:.2f} | "
           f"{base['throughput']:.0f} | {base['collisions']:.1f} | - | - |")
     best = None
-    for method, label, run_dir in found:
-        run = runner.load_run(run_dir)
+    for (method, label, run_dir), run in zip(found, runs, strict=True):
         policies = seed_policies(run, runner.restore_final_states(run, run_dir))
         numbers = summarise(evaluate_policies(run.env, run.env_params, policies, keys))
         info = runfolder.summary(run_dir)
