@@ -89,6 +89,7 @@ class FigureEightEnv(TrafficEnv):
     warmup_steps: int = checked(0, NON_NEGATIVE_INT)  # all-human steps inside reset
     controller: Controller = "policy"
     noise_form: str = "unscaled"
+    noise_generator: str = "threefry"  # how the N(0, 1) draws are made (sim.noise.GENERATORS)
     name: str = "figureeight0-v0"
     sub_steps = 1  # one simulator step per action
     exit_window = 1  # a closed loop: no vehicle leaves
@@ -110,7 +111,7 @@ class FigureEightEnv(TrafficEnv):
     def _loop_built(self) -> tuple[CrossingLoop, CrossingLoopParams]:
         av_controller = "external" if self.controller == "policy" else "human"
         return figure_eight(self.num_vehicles, self.num_av, av_controller=av_controller,
-                            noise_form=self.noise_form)
+                            noise_form=self.noise_form, noise_generator=self.noise_generator)
 
     @property
     def loop(self) -> CrossingLoop:

@@ -45,6 +45,7 @@ import numpy as np
 from flax import struct
 
 from trafjax.sim.junction import LANE_WIDTH, time_to_cover
+from trafjax.sim.network import wrap
 from trafjax.sim.scenarios import VEHICLE_LENGTH, Scenario, check_ring_fits, ring
 from trafjax.sim.state import TrafficState
 from trafjax.sim.step import Frame, SimParams, update_leaders
@@ -101,12 +102,12 @@ def with_radius(params: CrossingLoopParams, radius) -> CrossingLoopParams:
 def entry_distance(entry, position, length):
     """(N,) m: how far each front is behind the entry line at path position ``entry`` along
     the loop of ``length`` m, in [0, length) (just past the line: nearly ``length``)."""
-    return jnp.mod(entry - position, length)
+    return wrap(entry - position, length)
 
 
 def inside(c: CrossingParams, center, state: TrafficState, length):
     """(N,) bool: active vehicles whose body overlaps the conflict area centred at ``center``."""
-    past_entry = jnp.mod(state.position - (center - 0.5 * c.width), length)
+    past_entry = wrap(state.position - (center - 0.5 * c.width), length)
     return state.active & (past_entry < c.width + state.length)
 
 

@@ -30,7 +30,7 @@ from flax import struct
 
 from trafjax.sim import order as position_order
 from trafjax.sim.lanes import lane_end_obstacle
-from trafjax.sim.network import Network, RoadParams
+from trafjax.sim.network import Network, RoadParams, wrap
 from trafjax.sim.state import FREE_GAP, NO_LEADER, TrafficState
 
 OFFSETS = (-1, 0, 1)
@@ -188,7 +188,7 @@ def _leader_gap(network: Network, road: RoadParams, state: TrafficState, leader,
     lx, ll = state.position[leader], state.length[leader]
     if network.topology == "ring":
         gap = jnp.where(leader == _me(state, slot), road.length - length,
-                        jnp.mod(lx - x, road.length) - ll)
+                        wrap(lx - x, road.length) - ll)
     else:
         gap = lx - ll - x
     has = leader != NO_LEADER
@@ -203,7 +203,7 @@ def _follower_gap(network: Network, road: RoadParams, state: TrafficState, follo
     fx = state.position[follower]
     if network.topology == "ring":
         gap = jnp.where(follower == _me(state, slot), road.length - length,
-                        jnp.mod(x - fx, road.length) - length)
+                        wrap(x - fx, road.length) - length)
     else:
         gap = x - length - fx
     has = follower != NO_LEADER

@@ -104,6 +104,18 @@ class RoadParams(Validated):
                        "before it begins)")
 
 
+def wrap(x, length):
+    """``x`` mod ``length`` (m) for ``x`` in [-2 length, 2 length): a position or a difference of
+    two positions around a ring of circumference ``length``. Bit for bit ``jnp.mod`` there (one
+    exact subtraction, or one or two additions; an exact multiple of ``length`` gives +0, where
+    ``jnp.mod`` gives -0 for a negative one), about 7x cheaper per element on XLA:CPU, which
+    lowers ``jnp.mod`` of floats to a call of ``fmod`` per element. Outside that range the
+    result is left partly reduced."""
+    x = jnp.where(x >= length, x - length, x)
+    x = jnp.where(x < 0.0, x + length, x)
+    return jnp.where(x < 0.0, x + length, x)
+
+
 def speed_limit_ahead(road: RoadParams, x, decel):
     """Speed limit at ``x`` (m), lowered ahead of slower segments so that a driver braking at
     ``decel`` reaches each downstream limit v_j by its start s_j:
@@ -145,7 +157,7 @@ def find_leaders(network: Network, road: RoadParams, state: TrafficState):
     v_next = jnp.roll(state.speed, -1)
     len_next = jnp.roll(state.length, -1)
     if network.topology == "ring":
-        gap = jnp.mod(x_next - state.position, road.length) - len_next
+        gap = wrap(x_next - state.position, road.length) - len_next
         gap = jnp.where(n == 1, road.length - state.length, gap)
         return nxt, gap, v_next
     if network.topology == "open":

@@ -18,7 +18,7 @@ from flax import struct
 
 from trafjax.sim import controllers, inflow, junction, lane_change, models, neighbours, noise, order
 from trafjax.sim.inflow import inflow_is_av
-from trafjax.sim.network import Network, RoadParams, find_leaders, speed_limit_ahead
+from trafjax.sim.network import Network, RoadParams, find_leaders, speed_limit_ahead, wrap
 from trafjax.sim.state import AV, HUMAN, TrafficState
 from trafjax.validation import NON_NEGATIVE, POSITIVE, Range, Validated, checked, fail
 
@@ -218,7 +218,7 @@ def apply_boundaries(network: Network, params: SimParams, state: TrafficState,
     ``av_controller``, an index into ``controllers.CONTROLLERS``); nothing for a platoon."""
     road = params.road
     if network.topology == "ring":
-        return state.replace(position=jnp.mod(state.position, road.length))
+        return state.replace(position=wrap(state.position, road.length))
     if network.topology == "open":
         return apply_inflow(params, apply_outflow(road, state), av_controller)
     return state
