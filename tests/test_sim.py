@@ -8,7 +8,7 @@ import pytest
 
 from trafjax import data
 from trafjax.sim import metrics, models, scenarios
-from trafjax.sim.network import virtual_leader
+from trafjax.sim.network import virtual_leader, wrap
 from trafjax.sim.state import AV
 from trafjax.sim.step import rollout, update_leaders
 
@@ -268,3 +268,22 @@ def test_platoon_follows_i24_leader(controller):
     assert np.all(pos[:, 1:] - pos[:, :-1] > 5.0)
     # the platoon keeps moving with the leader (the drive is at highway speed)
     assert float(np.asarray(frames.speed).mean()) > 10.0
+
+
+@pytest.mark.parametrize("length", [260.0, 402.67, 2400.0, 0.5])
+def test_wrap_is_jnp_mod_bit_for_bit_on_two_laps_either_side(length):
+    """``network.wrap`` (no fmod call) gives ``jnp.mod``'s float32 bits on [-2 L, 2 L), the
+    range of ring positions and of differences of two positions, ends and near-ends included;
+    only an exact negative multiple of L differs, by the sign of zero."""
+    L = np.float32(length)
+    grid = np.linspace(-2 * L, 2 * L, 200_001, dtype=np.float32)[:-1]
+    edges = np.array([np.nextafter(np.float32(e), np.float32(t))
+                      for e in (-2 * L, -L, L, 2 * L) for t in (-np.inf, np.inf)])
+    tiny = np.finfo(np.float32).tiny  # the smallest normal (XLA:CPU flushes subnormals)
+    x = jnp.asarray(np.concatenate([grid, edges[(edges >= -2 * L) & (edges < 2 * L)],
+                                    np.float32([-L, -tiny, 0.0, tiny, L])]))
+    ours, ref = np.asarray(jax.jit(wrap)(x, L)), np.asarray(jnp.mod(x, L))
+    np.testing.assert_array_equal(ours, ref)  # equal as numbers (-0 == +0)
+    differ = ours.view(np.int32) != ref.view(np.int32)
+    assert np.all(ref[differ] == 0.0) and np.all(np.signbit(ref[differ]))
+    assert np.all((ours >= 0.0) & (ours <= L))
