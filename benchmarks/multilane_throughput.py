@@ -3,7 +3,7 @@ highway-env in the same run.
 
     python benchmarks/multilane_throughput.py [--json] [--networks i210,bottleneck] \
         [--batches 1,8,64] [--steps 100] [--sumo-steps 500] [--highway-env-vehicles 200] \
-        [--devices 2]
+        [--devices 2] [--noise-generators threefry,box_muller]
 
 Rows (vehicle-steps per second of wall time and of process CPU time; the CPU time is the
 steadier figure on a shared machine, and for XLA it counts every thread):
@@ -15,7 +15,10 @@ steadier figure on a shared machine, and for XLA it counts every thread):
   warm-up at batch 1 (I-210: 1500 s, until the queue behind the slow section holds about 1000
   vehicles; bottleneck: 300 s), copied over the batch; vehicle-steps count the vehicles present.
   With ``--devices 2`` each batch is split over two XLA host devices (one CPU thread each,
-  ``trafjax.replicas``), the batch-1 row excepted.
+  ``trafjax.replicas``), the batch-1 row excepted. ``--noise-generators`` lists the
+  simulator's N(0, 1) generators to time, one set of trafjax rows each (``sim.noise``:
+  ``threefry`` is ``jax.random.normal``, the default; ``box_muller`` draws a different stream of
+  the same distribution, cheaper on CPU); each generator fills its own road.
 - ``sumo``: the same road in SUMO through libsumo (``benchmarks/sumo_multilane.py``): its own
   IDM with the same parameters + LC2013, the same inflow per lane, dt and warm-up, stepped by
   ``simulationStep`` only.
@@ -45,13 +48,13 @@ from trafjax import replicas
 from trafjax.sim import scenarios
 
 
-def _networks():
+def _networks(noise_generator: str = "threefry"):
     """name -> (trafjax (scenario, params), SUMO edges (length m, lanes, speed m/s), inflow per
     lane veh/h, entry speed m/s, SUMO IDM parameters, warm-up s), the two roads alike."""
     from trafjax.sim import highways
 
-    i210 = highways.i210()
-    bottleneck = highways.bottleneck(1)
+    i210 = highways.i210(noise_generator=noise_generator)
+    bottleneck = highways.bottleneck(1, noise_generator=noise_generator)
     flow_idm = {"v0": 30.0, "T": 1.0, "a": 1.0, "b": 1.5, "delta": 4.0, "s0": 2.0}
     return {
         "i210": (i210, [(2300.0, 5, 29.06), (100.0, 5, 6.0)], 2050.0, 25.5,
@@ -186,18 +189,25 @@ def main(argv=None) -> None:
     p.add_argument("--highway-env-steps", type=int, default=100)
     p.add_argument("--devices", type=int, default=1,
                    help="XLA host devices to split each batch over (one CPU thread each)")
+    p.add_argument("--noise-generators", default="threefry",
+                   help="comma-separated simulator noise generators (threefry, box_muller)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     replicas.set_host_devices(args.devices)
     batches = [int(b) for b in args.batches.split(",")]
     names = args.networks.split(",")
     rows = ring_rows(batches, args.steps) if "ring" in names else []
-    roads = _networks() if set(names) - {"ring"} else {}
-    for name in (n for n in names if n != "ring"):
-        (scenario, params), edges, inflow, speed, idm, warmup_s = roads[name]
-        rows += trafjax_rows(name, scenario, params, warmup_s, batches, args.steps,
-                             args.devices)
-        if importlib.util.find_spec("libsumo") is not None:
+    roads = [n for n in names if n != "ring"]
+    for generator in args.noise_generators.split(",") if roads else ():
+        networks = _networks(generator)
+        for name in roads:
+            (scenario, params), *_, warmup_s = networks[name]
+            rows += [{**row, "noise_generator": generator} for row in trafjax_rows(
+                name, scenario, params, warmup_s, batches, args.steps, args.devices)]
+    if roads and importlib.util.find_spec("libsumo") is not None:
+        networks = _networks()
+        for name in roads:
+            (_, params), edges, inflow, speed, idm, warmup_s = networks[name]
             rows.append(sumo_row(name, edges, inflow, speed, idm, float(params.dt), warmup_s,
                                  args.sumo_steps))
     if args.highway_env_vehicles and importlib.util.find_spec("highway_env") is not None:
@@ -206,10 +216,11 @@ def main(argv=None) -> None:
     if args.json:
         print(json.dumps(result))
         return
-    print(f"{'engine':>12} {'network':>22} {'batch':>5} {'devices':>7} {'vehicles':>8} "
-          f"{'veh-steps/s':>12} {'CPU veh-steps/s':>15}")
+    print(f"{'engine':>12} {'network':>22} {'noise':>10} {'batch':>5} {'devices':>7} "
+          f"{'vehicles':>8} {'veh-steps/s':>12} {'CPU veh-steps/s':>15}")
     for r in rows:
-        print(f"{r['engine']:>12} {r['network']:>22} {r['batch']:>5} {r.get('devices', 1):>7} "
+        print(f"{r['engine']:>12} {r['network']:>22} {r.get('noise_generator', ''):>10} "
+              f"{r['batch']:>5} {r.get('devices', 1):>7} "
               f"{r['vehicles']:>8.0f} {r['vehicle_steps_per_s']:>12.3g} "
               f"{r['cpu_vehicle_steps_per_s']:>15.3g}")
     print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
