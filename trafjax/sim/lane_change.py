@@ -93,9 +93,15 @@ def mobil(p: LaneChangeParams, gain_self, gain_new_follower, gain_old_follower,
     return margin, accel_new_follower >= -p.safe_braking
 
 
+def decision_phases(num_slots: int) -> np.ndarray:
+    """(N,) float32: slot i's decision phase frac(i GOLDEN), in [0, 1). A NumPy constant: as a
+    traced ``jnp.mod`` XLA:CPU recomputed it by one ``fmod`` call per slot in every step."""
+    return np.fmod(np.arange(num_slots, dtype=np.float32) * np.float32(GOLDEN), np.float32(1.0))
+
+
 def decision_due(p: LaneChangeParams, time, dt, num_slots: int):
     """(N,) bool: slots whose staggered decision instant falls in (time - dt, time]."""
-    phase = jnp.mod(jnp.arange(num_slots) * GOLDEN, 1.0)
+    phase = decision_phases(num_slots)
     return jnp.floor(time / p.decision_period + phase) > jnp.floor(
         (time - dt) / p.decision_period + phase)
 
@@ -108,7 +114,7 @@ def decision_capacity(num_slots: int, dt: float, decision_period: float) -> int:
     if not decision_period > 0.0 or dt / decision_period + 2e-3 >= 1.0:
         return num_slots  # (a bad period is refused by the params' own check)
     arc = dt / decision_period + 2e-3
-    phase = np.sort(np.mod(np.arange(num_slots) * GOLDEN, 1.0))
+    phase = np.sort(decision_phases(num_slots).astype(np.float64))
     ends = np.concatenate([phase, phase + 1.0])
     most = np.max(np.searchsorted(ends, phase + arc, side="right") - np.arange(num_slots))
     return int(min(num_slots, most + 1))
