@@ -123,9 +123,11 @@ def test_holding_rules_match_a_numpy_reference():
         np.testing.assert_array_equal(np.asarray(got[1]), want[1])
 
 
-@pytest.mark.parametrize("name", ["figureeight0-v0", "figureeight2-v0"])
-def test_long_random_rollout_no_conflict_no_overlap_no_nan(name):
-    env, params = make(name)
+@pytest.mark.parametrize("name, generator", [("figureeight0-v0", "threefry"),
+                                             ("figureeight2-v0", "threefry"),
+                                             ("figureeight0-v0", "box_muller")])
+def test_long_random_rollout_no_conflict_no_overlap_no_nan(name, generator):
+    env, params = make(name, noise_generator=generator)
     steps, batch = 3000, 4  # 300 s, twice the horizon
 
     def episode(key):
@@ -192,6 +194,8 @@ def test_bad_input_is_one_line():
         make("figureeight0-v0", num_av=15)
     with pytest.raises(ValidationError, match="unknown option"):
         make("figureeight0-v0", lanes=2)
+    with pytest.raises(ValidationError, match="noise_generator"):
+        make("figureeight0-v0", noise_generator="mersenne")
     env, params = make("figureeight0-v0")
     with pytest.raises(ValidationError, match="radius"):
         env.check_params(params.replace(radius=1.0))

@@ -15,7 +15,9 @@ figureeight1 7 and 7 interleaved, figureeight2 14 AVs. Episodes start at rest, e
 
 Humans are Flow's benchmark drivers: IDM (v0 30, T 1, a 1, b 1.5, delta 4, s0 2) with
 acceleration noise N(0, 0.2) added unscaled, as in the 2018 Flow that produced Table 3.1
-(``noise_form="unscaled"``). ``controller="human"`` drives the AV slots as humans and
+(``noise_form="unscaled"``); ``noise_generator="box_muller"`` draws that noise from a cheaper
+generator than ``jax.random.normal`` (a different stream of the same N(0, 1);
+``trafjax.sim.noise``). ``controller="human"`` drives the AV slots as humans and
 ignores the action: the all-human baseline of Table 3.1 on the same episode. Note that Table 3.1
 reports Flow's *evaluation* return, the per-step mean speed of all vehicles averaged over the
 episode (m/s; ``AccelEnv.compute_reward`` with ``evaluate = True``), which is ``info["mean_speed"]``
