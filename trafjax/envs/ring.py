@@ -27,6 +27,7 @@ from flax import struct
 from trafjax.envs.base import Box, Env, finite_action, invalid_outcome
 from trafjax.envs.traffic import HumanTwinByField
 from trafjax.sim import metrics
+from trafjax.sim.network import wrap
 from trafjax.sim.scenarios import Scenario, check_ring_fits, ring
 from trafjax.sim.state import TrafficState
 from trafjax.sim.step import AVController, SimParams
@@ -174,7 +175,7 @@ class RingEnv(VariableLengthRing, HumanTwinByField, Env):
     def observe(self, params: RingParams, state: RingState):
         s, idx = state.traffic, self.av_slots
         v, v_lead = s.speed[idx], s.leader_speed[idx]
-        dx = jnp.mod(s.position[(idx + 1) % self.num_vehicles] - s.position[idx], state.length)
+        dx = wrap(s.position[(idx + 1) % self.num_vehicles] - s.position[idx], state.length)
         obs = jnp.stack([v / params.obs_speed_scale, (v_lead - v) / params.obs_speed_scale,
                          dx / params.obs_length_scale], axis=-1)
         return obs.reshape(-1).astype(jnp.float32)
