@@ -143,6 +143,21 @@ def test_run_folder_rebuilds_the_env_as_trained_when_a_default_changes(hierarchy
     assert runner.build(exp, prepare=False).env.num_controlled == 3
 
 
+def test_unrecorded_highway_run_folder_is_rebuilt_with_its_old_defaults(hierarchy_run, tmp_path):
+    """A highway run folder from before the static options were recorded was trained with a
+    500-step warm-up on 200 slots; it is rebuilt so, unless its file set them itself."""
+    _, out, _ = hierarchy_run
+    saved = json.loads((out / "config.json").read_text())
+    del saved["env_static_options"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    exp, _ = runner.read_config(tmp_path)
+    assert exp.env_options == {"warmup_steps": 20, "horizon": 60, "num_slots": 40}
+    saved["experiment"]["env_options"] = {}
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    env = runner.build(runner.read_config(tmp_path)[0], prepare=False).env
+    assert (env.warmup_steps, env.num_slots) == (500, 200)
+
+
 def test_checkpoint_round_trip(tmp_path):
     tree = {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.PRNGKey(3),
             "step": jnp.int32(7), "empty": jnp.zeros((3, 0))}  # MJX states hold (n, 0) arrays

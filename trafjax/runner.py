@@ -35,7 +35,12 @@ from tqdm import tqdm
 from trafjax.checkpoint import Checkpointer, CheckpointError, damage, open_checkpoints, saved_steps
 from trafjax.envs import make
 from trafjax.envs.base import SYNC_AXIS
-from trafjax.envs.registry import pinned_options, static_options, with_overrides
+from trafjax.envs.registry import (
+    UNRECORDED_STATIC_OPTIONS,
+    pinned_options,
+    static_options,
+    with_overrides,
+)
 from trafjax.envs.traffic import fixed_horizon
 from trafjax.experiments import Experiment, algorithm_module, from_dict
 from trafjax.fileio import write_text_atomic
@@ -178,9 +183,9 @@ def read_config(run_dir: str | Path) -> tuple[Experiment, int]:
         exp, seed = saved["experiment"], saved["seed"]
         raw = {key: exp[key] for key in ("algorithm", "env", "config", "env_options",
                                          "env_params", "seeds", "description")}
-        if "env_static_options" in saved:  # the env as trained, whatever today's defaults
-            raw["env_options"] = pinned_options(exp["env"], raw["env_options"],
-                                                saved["env_static_options"])
+        recorded = saved.get("env_static_options", UNRECORDED_STATIC_OPTIONS.get(exp["env"]))
+        if recorded is not None:  # the env as trained, whatever today's defaults
+            raw["env_options"] = pinned_options(exp["env"], raw["env_options"], recorded)
         check_seed(seed)
         return from_dict(exp["name"], raw, []), seed
     except OSError as err:

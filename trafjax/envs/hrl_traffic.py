@@ -33,6 +33,7 @@ from trafjax.envs.base import Box, Env, finite_action
 from trafjax.envs.ring import VariableLengthRing, check_length_range
 from trafjax.envs.traffic import HumanTwinByField
 from trafjax.sim import controllers, metrics
+from trafjax.sim.highways import JAM_SPACING
 from trafjax.sim.scenarios import Scenario, open_road, ring
 from trafjax.sim.state import AV, TrafficState
 from trafjax.sim.step import MAX_DT, SimParams
@@ -54,6 +55,8 @@ RING_FEATURES = 5  # v_ego, v_lead, gap_lead, v_follow, gap_follow
 HIGHWAY_FEATURES = 3  # v_ego, v_lead, gap_lead
 GAP_SCALE = 20.0  # m: the highway's observed gap is gap / GAP_SCALE ...
 GAP_CAP = 5.0  # ... capped here (100 m and beyond: 5), as h-baselines' highway observation
+HIGHWAY_LENGTH = 2800.0  # m: 2500 m at 30 m/s, then 300 m at 6 m/s
+HIGHWAY_JAM_CAPACITY = round(HIGHWAY_LENGTH / JAM_SPACING)  # 400 vehicles at standstill
 
 RewardForm = Literal["n_mean_sq", "mean_sq"]
 
@@ -287,8 +290,11 @@ class HighwayHRLEnv(GoalSpeedSpaces, HumanTwinByField, Env):
 
     Open road of 2500 m at 30 m/s plus a 300 m downstream segment at 6 m/s (2800 m), fed
     2215 veh/h entering at 24.1 m/s, 1 in 22 inflow vehicles an AV (deterministic); humans IDM
-    a 1.3, b 2.0, noise 0.3 (sqrt(dt) scaling); dt 0.4 s; ``num_slots`` vehicle slots. The road
-    starts empty and ``reset`` runs ``warmup_steps`` steps with every AV driving as a human.
+    a 1.3, b 2.0, noise 0.3 (sqrt(dt) scaling); dt 0.4 s; ``num_slots`` vehicle slots (default
+    400, the road's jam capacity at 7 m a vehicle, so the queue behind the slow segment is never
+    capped by a want of slots). The road starts empty and ``reset`` runs ``warmup_steps`` steps
+    (default 1500 = 600 s, Ch. 4's warm-up for both traffic tasks) with every AV driving as a
+    human.
 
     A centralised policy controls ``num_controlled`` = 5 AV slots: the 5 most downstream active
     AVs (``jax.lax.top_k`` over positions masked by kind == AV & active), ordered downstream
@@ -302,9 +308,9 @@ class HighwayHRLEnv(GoalSpeedSpaces, HumanTwinByField, Env):
     AV slots in [0, 20] m/s.
     """
 
-    num_slots: int = checked(200, POSITIVE_INT)
+    num_slots: int = checked(HIGHWAY_JAM_CAPACITY, POSITIVE_INT)
     num_controlled: int = checked(5, POSITIVE_INT)  # <= num_slots
-    warmup_steps: int = checked(500, NON_NEGATIVE_INT)  # 200 s: first vehicles past the control
+    warmup_steps: int = checked(1500, NON_NEGATIVE_INT)  # thesis Ch. 4; the queue is formed
     horizon: int = checked(1500, POSITIVE_INT)
     dt: float = checked(0.4, Range(0.0, MAX_DT, low_open=True), "s")
     noise_form: str = "sqrt_dt"
@@ -321,7 +327,7 @@ class HighwayHRLEnv(GoalSpeedSpaces, HumanTwinByField, Env):
     def _build(self):
         return open_road(
             self.num_slots,
-            2800.0,
+            HIGHWAY_LENGTH,
             limits=((0.0, 30.0), (2500.0, 6.0)),
             inflow_rate=2215.0,
             inflow_speed=24.1,

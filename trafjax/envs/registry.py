@@ -103,6 +103,14 @@ def static_options(env: Env) -> dict:
             if f.init and f.name != "name" and isinstance(getattr(env, f.name), JSON_SCALARS)}
 
 
+UNRECORDED_STATIC_OPTIONS = {"highway-hrl-v0": {"warmup_steps": 500, "num_slots": 200}}
+"""Static options of the run folders written before run folders recorded them (Dec 25,
+2026), for the envs whose defaults have changed since and were the same for every such run:
+``highway-hrl-v0`` warmed up 500 steps on 200 slots until it took Ch. 4's 1500-step warm-up
+and its jam capacity of 400 slots. (ring-hrl-v0's warm-up changed before the recording began,
+so its unrecorded runs hold either value and are rebuilt with today's.)"""
+
+
 def pinned_options(name: str, options: dict, recorded: dict) -> dict:
     """``options`` plus each ``recorded`` static option (``static_options`` of the env a run was
     trained on) whose value ``make(name, **options)`` no longer has by default: the options that
