@@ -173,8 +173,9 @@ def load_final_policy(run_dir: str | Path, seed: int):
 def read_config(run_dir: str | Path) -> tuple[Experiment, int]:
     """The experiment and seed recorded in a run folder's ``config.json``; ``RunFolderError``
     if there is none or it is damaged (invalid JSON, missing keys, wrong types). The env's
-    recorded static options that are no longer its defaults join ``env_options``, so the env is
-    rebuilt as it was trained."""
+    recorded static options (for a folder older than the record,
+    ``registry.UNRECORDED_STATIC_OPTIONS``) that are no longer its defaults join
+    ``env_options``, so the env is rebuilt as it was trained."""
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise RunFolderError(f"{run_dir} is not a run folder (no config.json)")
