@@ -22,12 +22,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from trafjax.envs import make
+from trafjax.evaluate import mean_while_alive, speed_record
 from trafjax.rl.trainer import policy_episode
 
 
 def record(step):
-    """Per step: all vehicles' mean speed (m/s), vehicles present, reward, episode running."""
-    return step.info["mean_speed"], step.info["num_vehicles"], step.reward, step.alive
+    """Per step: ``evaluate.speed_record`` (mean speed, running), vehicles present, reward."""
+    return speed_record(step), step.info["num_vehicles"], step.reward
 
 
 def all_human(warmup: int, slots: int, keys) -> dict:
@@ -37,10 +38,10 @@ def all_human(warmup: int, slots: int, keys) -> dict:
     zero = jnp.zeros(env.action_space(params).shape)
 
     def episode(key):
-        (speed, count, reward, alive), _ = policy_episode(env, params, lambda o: zero, key,
-                                                          record)
-        mean_speed = jnp.sum(jnp.where(alive, speed, 0.0)) / jnp.maximum(jnp.sum(alive), 1)
-        return mean_speed, count[0], jnp.max(count), jnp.sum(jnp.where(alive, reward, 0.0))
+        ((speed, alive), count, reward), _ = policy_episode(env, params, lambda o: zero, key,
+                                                            record)
+        return (mean_while_alive(speed, alive), count[0], jnp.max(count),
+                jnp.sum(jnp.where(alive, reward, 0.0)))
 
     speed, start, most, ret = (np.asarray(x) for x in jax.jit(jax.vmap(episode))(keys))
     return {"warmup_steps": warmup, "num_slots": slots, "mean_speed": float(speed.mean()),

@@ -198,10 +198,15 @@ def speed_record(step):
     return step.info["mean_speed"], step.alive
 
 
+def mean_while_alive(values, alive):
+    """Mean of the per-step ``values`` (T,) over the steps where the episode ran (``alive``)."""
+    return jnp.sum(jnp.where(alive, values, 0.0)) / jnp.maximum(jnp.sum(alive), 1)
+
+
 def episode_mean_speed(env, params, policy, key):
     """Mean over the control steps of one episode of the mean speed of all vehicles (m/s)."""
     (speeds, alive), _ = policy_episode(env, params, policy, key, speed_record)
-    return jnp.sum(jnp.where(alive, speeds, 0.0)) / jnp.maximum(jnp.sum(alive), 1)
+    return mean_while_alive(speeds, alive)
 
 
 def human_twin(env):

@@ -33,7 +33,8 @@ from trafjax.envs.base import Box, Env, finite_action
 from trafjax.envs.ring import VariableLengthRing, check_length_range
 from trafjax.envs.traffic import HumanTwinByField
 from trafjax.sim import controllers, metrics
-from trafjax.sim.highways import JAM_SPACING
+from trafjax.sim.highways import jam_capacity
+from trafjax.sim.lanes import Segment
 from trafjax.sim.scenarios import Scenario, open_road, ring
 from trafjax.sim.state import AV, TrafficState
 from trafjax.sim.step import MAX_DT, SimParams
@@ -56,7 +57,7 @@ HIGHWAY_FEATURES = 3  # v_ego, v_lead, gap_lead
 GAP_SCALE = 20.0  # m: the highway's observed gap is gap / GAP_SCALE ...
 GAP_CAP = 5.0  # ... capped here (100 m and beyond: 5), as h-baselines' highway observation
 HIGHWAY_LENGTH = 2800.0  # m: 2500 m at 30 m/s, then 300 m at 6 m/s
-HIGHWAY_JAM_CAPACITY = round(HIGHWAY_LENGTH / JAM_SPACING)  # 400 vehicles at standstill
+HIGHWAY_JAM_CAPACITY = jam_capacity((Segment(HIGHWAY_LENGTH, 1, 30.0),))  # 400 at standstill
 
 RewardForm = Literal["n_mean_sq", "mean_sq"]
 
